@@ -1,0 +1,279 @@
+//! Dense disparity in memory, its 16-bit file form, and the 0–255 map the network sees.
+//!
+//! Normalisation (paper §4.3: "We normalize the disparity map in range 0 to 255 ... This
+//! normalization essentially takes care of varying baselines"): disparity is `d = f·B / Z`, so
+//! the same scene seen with another baseline `B` (or focal length) differs by one factor. The
+//! map is therefore divided by a robust scale of itself — a high percentile of the valid
+//! disparities — and clamped:
+//!
+//! `grey = round(min(255, 255·d / d_p))`, `d_p` = the `high_percentile` of valid `d`.
+//!
+//! Any factor cancels, so one scene gives the same map at any baseline. Zero disparity
+//! (infinitely far) stays black; no offset is subtracted, so grey is the depth ratio
+//! `Z_p / Z`, and "dark = far, bright = near" keeps its meaning across maps. Outliers: the few
+//! pixels above the percentile (speckle matches with huge disparity) saturate at 255 instead of
+//! darkening the whole map. Invalid pixels (NaN, ±inf, negative — "no estimate") are excluded
+//! from the statistics and painted `invalid_grey`, 255 by default: a hole must never look like
+//! free space. deepfly-stereo fills holes before this step, so it matters only for maps from
+//! elsewhere.
+
+use crate::boxes::FrameSize;
+use image::GrayImage;
+use serde::{Deserialize, Serialize};
+
+/// A dense float disparity map of the left view, row-major, top row first. Pixels without an
+/// estimate hold a non-finite value (`f32::INFINITY` when decoded from file, as in the PFMs of
+/// `../shared/stereo`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DisparityMap {
+    pub size: FrameSize,
+    pub data: Vec<f32>,
+}
+
+/// Why a disparity buffer is unusable.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DisparityError {
+    #[error("disparity buffer has {got} values, a {size} map needs {expected}")]
+    WrongLength {
+        size: FrameSize,
+        expected: usize,
+        got: usize,
+    },
+}
+
+/// Whether a disparity value is an estimate.
+pub fn is_valid(d: f32) -> bool {
+    d.is_finite() && d >= 0.0
+}
+
+impl DisparityMap {
+    pub fn new(size: FrameSize, data: Vec<f32>) -> Result<Self, DisparityError> {
+        let expected = size.width as usize * size.height as usize;
+        if data.len() != expected {
+            return Err(DisparityError::WrongLength {
+                size,
+                expected,
+                got: data.len(),
+            });
+        }
+        Ok(Self { size, data })
+    }
+
+    pub fn get(&self, x: u32, y: u32) -> f32 {
+        self.data[y as usize * self.size.width as usize + x as usize]
+    }
+
+    /// 16-bit file form, KITTI's convention: `round(d · 256)`, 0 = no estimate. Valid values
+    /// below 1/512 px are stored as 1 (1/256 px) so they stay distinct from "no estimate";
+    /// values above 255.996 px saturate at 65535.
+    pub fn to_u16(&self) -> Vec<u16> {
+        self.data
+            .iter()
+            .map(|&d| {
+                if is_valid(d) {
+                    (d * 256.0).round().clamp(1.0, 65535.0) as u16
+                } else {
+                    0
+                }
+            })
+            .collect()
+    }
+
+    /// Inverse of [`DisparityMap::to_u16`]: `v / 256`, 0 → `f32::INFINITY` (no estimate).
+    pub fn from_u16(size: FrameSize, values: &[u16]) -> Result<Self, DisparityError> {
+        let data = values
+            .iter()
+            .map(|&v| {
+                if v == 0 {
+                    f32::INFINITY
+                } else {
+                    v as f32 / 256.0
+                }
+            })
+            .collect();
+        Self::new(size, data)
+    }
+}
+
+/// How disparity becomes the 0–255 map.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NormaliseConfig {
+    /// Percentile (0–100, nearest rank) of the valid disparities that maps to grey 255.
+    pub high_percentile: f32,
+    /// Grey value of pixels without an estimate (255: unknown is treated as an obstacle).
+    pub invalid_grey: u8,
+}
+
+impl Default for NormaliseConfig {
+    fn default() -> Self {
+        Self {
+            high_percentile: 99.0,
+            invalid_grey: 255,
+        }
+    }
+}
+
+impl NormaliseConfig {
+    /// Checks the values a config file may have got wrong; names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.high_percentile > 0.0 && self.high_percentile <= 100.0) {
+            return Err(format!(
+                "normalise.high_percentile must be in (0, 100], got {}",
+                self.high_percentile
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Nearest-rank percentile: the value at rank `ceil(p/100 · n)` (1-based) of the sorted
+/// values; `None` for no values.
+pub fn percentile(values: &mut [f32], p: f32) -> Option<f32> {
+    if values.is_empty() {
+        return None;
+    }
+    let n = values.len();
+    let rank = ((p as f64 / 100.0) * n as f64).ceil().clamp(1.0, n as f64) as usize;
+    let (_, v, _) = values.select_nth_unstable_by(rank - 1, f32::total_cmp);
+    Some(*v)
+}
+
+/// The disparity that maps to 255 for this map: the configured percentile of valid values.
+/// `None` when no pixel has an estimate.
+pub fn normalisation_scale(map: &DisparityMap, cfg: &NormaliseConfig) -> Option<f32> {
+    let mut valid: Vec<f32> = map.data.iter().copied().filter(|&d| is_valid(d)).collect();
+    percentile(&mut valid, cfg.high_percentile)
+}
+
+/// The 0–255 greyscale map of a disparity map (see the module documentation).
+pub fn normalise(map: &DisparityMap, cfg: &NormaliseConfig) -> GrayImage {
+    let scale = normalisation_scale(map, cfg).unwrap_or(0.0);
+    let pixels = map
+        .data
+        .iter()
+        .map(|&d| {
+            if !is_valid(d) {
+                cfg.invalid_grey
+            } else if scale <= 0.0 {
+                // Every estimate is zero disparity: all infinitely far.
+                0
+            } else {
+                (255.0 * d / scale).min(255.0).round() as u8
+            }
+        })
+        .collect();
+    GrayImage::from_raw(map.size.width, map.size.height, pixels)
+        .expect("DisparityMap::new checked the length")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentile_nearest_rank() {
+        // 1..=10: the 90th percentile is rank ceil(9) = 9 -> 9; the 95th is rank 10 -> 10;
+        // the 1st is rank 1 -> 1.
+        let mut v: Vec<f32> = (1..=10).rev().map(|i| i as f32).collect();
+        assert_eq!(percentile(&mut v, 90.0), Some(9.0));
+        assert_eq!(percentile(&mut v, 95.0), Some(10.0));
+        assert_eq!(percentile(&mut v, 1.0), Some(1.0));
+        assert_eq!(percentile(&mut [], 50.0), None);
+    }
+
+    #[test]
+    fn normalise_by_hand() {
+        // Ten valid values 1..=10 plus an outlier 100 and a hole. 11 valid values: the 90th
+        // percentile is rank ceil(9.9) = 10 -> 10. Grey = round(255 d / 10):
+        // 1 -> 25.5 -> 26 (round half away from zero), 5 -> 127.5 -> 128, 10 -> 255,
+        // 100 -> clamped 255, inf -> invalid_grey.
+        let mut data: Vec<f32> = (1..=10).map(|i| i as f32).collect();
+        data.push(100.0);
+        data.push(f32::INFINITY);
+        let map = DisparityMap::new(FrameSize::new(4, 3), data).unwrap();
+        let cfg = NormaliseConfig {
+            high_percentile: 90.0,
+            invalid_grey: 200,
+        };
+        let g = normalise(&map, &cfg);
+        assert_eq!(
+            g.as_raw(),
+            &vec![26, 51, 77, 102, 128, 153, 179, 204, 230, 255, 255, 200]
+        );
+    }
+
+    #[test]
+    fn degenerate_maps() {
+        let size = FrameSize::new(2, 2);
+        let far = DisparityMap::new(size, vec![0.0; 4]).unwrap();
+        assert_eq!(
+            normalise(&far, &NormaliseConfig::default()).as_raw(),
+            &vec![0; 4]
+        );
+        let none = DisparityMap::new(size, vec![f32::NAN, -1.0, f32::INFINITY, f32::NEG_INFINITY])
+            .unwrap();
+        assert_eq!(
+            normalise(&none, &NormaliseConfig::default()).as_raw(),
+            &vec![255; 4]
+        );
+        assert!(DisparityMap::new(size, vec![0.0; 3]).is_err());
+    }
+
+    /// One scene, two baselines: depth Z per pixel, d = f B / Z with B = 0.25 m and 0.18 m.
+    #[test]
+    fn same_scene_two_baselines_same_map() {
+        let size = FrameSize::new(64, 40);
+        let f = 396.17782f32;
+        let depth: Vec<f32> = (0..size.width * size.height)
+            .map(|i| {
+                let (x, y) = (i % size.width, i / size.width);
+                // Far background 40 m, a near pole at 2.5 m, a ground ramp, one hole.
+                if (20..26).contains(&x) {
+                    2.5
+                } else if y > 25 {
+                    1.5 * 40.0 / (y - 24) as f32
+                } else if x == 3 && y == 3 {
+                    f32::NAN
+                } else {
+                    40.0
+                }
+            })
+            .collect();
+        let at = |b: f32| {
+            let d = depth
+                .iter()
+                .map(|&z| if z.is_nan() { f32::INFINITY } else { f * b / z });
+            normalise(
+                &DisparityMap::new(size, d.collect()).unwrap(),
+                &NormaliseConfig::default(),
+            )
+        };
+        let (a, b) = (at(0.25), at(0.18));
+        let worst = a
+            .as_raw()
+            .iter()
+            .zip(b.as_raw())
+            .map(|(p, q)| (*p as i32 - *q as i32).abs())
+            .max()
+            .unwrap();
+        assert!(worst <= 1, "maps differ by {worst} grey levels");
+        // And the map is not trivially flat: pole bright, background dark.
+        assert_eq!(a.get_pixel(22, 10).0[0], 255);
+        assert!(a.get_pixel(40, 10).0[0] < 30);
+    }
+
+    #[test]
+    fn u16_round_trip() {
+        let size = FrameSize::new(3, 2);
+        let m =
+            DisparityMap::new(size, vec![0.0, 1.5, 63.99609375, f32::NAN, -2.0, 300.0]).unwrap();
+        let v = m.to_u16();
+        // 0 -> 1 (kept distinct from "none"), 1.5*256 = 384, 63.99609375*256 = 16383.
+        assert_eq!(v, vec![1, 384, 16383, 0, 0, 65535]);
+        let back = DisparityMap::from_u16(size, &v).unwrap();
+        assert_eq!(back.data[1], 1.5);
+        assert_eq!(back.data[2], 63.99609375);
+        assert!(back.data[3].is_infinite());
+    }
+}
