@@ -465,6 +465,16 @@ impl Dataset {
     /// manifest could be read, even if samples have problems (their labels then default to
     /// unlabelled), so tools can still show it.
     pub fn check(root: impl AsRef<Path>, level: CheckLevel) -> (Option<Dataset>, Report) {
+        Dataset::check_with_progress(root, level, &|| {})
+    }
+
+    /// [`Dataset::check`], calling `tick` once per sample checked (from worker threads), for
+    /// progress bars over large datasets.
+    pub fn check_with_progress(
+        root: impl AsRef<Path>,
+        level: CheckLevel,
+        tick: &(dyn Fn() + Sync),
+    ) -> (Option<Dataset>, Report) {
         let root = root.as_ref().to_path_buf();
         let mut problems = Vec::new();
         let manifest_path = root.join(MANIFEST);
@@ -578,6 +588,7 @@ impl Dataset {
                         ps.push(Problem { path: raw, kind });
                     }
                 }
+                tick();
                 (
                     Sample {
                         id: id.clone(),

@@ -1,0 +1,117 @@
+//! The command line of dftrain.
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// deepfly training tool: datasets now, the network soon.
+#[derive(Debug, Parser)]
+#[command(name = "dftrain", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Make, check, summarise, preview, convert and augment datasets.
+    #[command(subcommand)]
+    Data(DataCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum DataCommand {
+    /// List every problem of a dataset; exit code 1 if there is an error.
+    Check {
+        /// Dataset folder (with manifest.json).
+        dataset: PathBuf,
+        /// Read only image headers instead of decoding every image.
+        #[arg(long)]
+        quick: bool,
+    },
+    /// Counts, label states, box-count histogram and box sizes.
+    Stats {
+        dataset: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Contact sheet PNG of maps with their boxes, slot numbers and waypoints.
+    Preview {
+        dataset: PathBuf,
+        /// Output PNG.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Tiles per row.
+        #[arg(long, default_value_t = 6)]
+        cols: u32,
+        /// Tile scale relative to the map.
+        #[arg(long, default_value_t = 0.375)]
+        scale: f32,
+        /// At most this many maps (in manifest order).
+        #[arg(long, default_value_t = 60)]
+        limit: usize,
+        /// Only this split.
+        #[arg(long)]
+        split: Option<String>,
+    },
+    /// Export labels to COCO / YOLO / VOC, or import them from there into the dataset.
+    Convert {
+        dataset: PathBuf,
+        /// Export to this format (coco, yolo, voc) into --output.
+        #[arg(long, conflicts_with = "from", required_unless_present = "from")]
+        to: Option<deepfly_core::convert::LabelFormat>,
+        /// Output folder of an export.
+        #[arg(short, long, requires = "to")]
+        output: Option<PathBuf>,
+        /// Import from this format (coco, yolo, voc), reading --input.
+        #[arg(long)]
+        from: Option<deepfly_core::convert::LabelFormat>,
+        /// COCO JSON file, YOLO folder or VOC folder to import.
+        #[arg(short, long, requires = "from")]
+        input: Option<PathBuf>,
+    },
+    /// Write augmented copies (mirrored / smoothed, §4.3) as a new dataset, for inspection.
+    Augment {
+        dataset: PathBuf,
+        /// New dataset folder.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Data config with the [augment] table.
+        #[arg(long, default_value = "configs/data.toml")]
+        config: PathBuf,
+        /// Seed of the draws.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Augmented copies per labelled map.
+        #[arg(long, default_value_t = 1)]
+        copies: u64,
+    },
+    /// Generate the procedural sample dataset (datasets/sample is `--count 36 --seed 7`).
+    Sample {
+        /// Output dataset folder.
+        #[arg(short, long)]
+        output: PathBuf,
+        #[arg(long, default_value_t = 36)]
+        count: u64,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Every n-th map goes to the "val" split.
+        #[arg(long, default_value_t = 6)]
+        val_every: u64,
+        /// Leave the last n maps unlabelled (work for people).
+        #[arg(long, default_value_t = 4)]
+        unlabelled: u64,
+        /// Replace an existing dataset at --output.
+        #[arg(long)]
+        force: bool,
+    },
+}
+
+/// Parses the command line and runs it.
+pub fn run() -> anyhow::Result<ExitCode> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Data(d) => crate::data::run(d),
+    }
+}

@@ -1,0 +1,490 @@
+//! `dftrain data ...`.
+
+use crate::cli::DataCommand;
+use crate::progress::Progress;
+use crate::sample::{SampleSpec, scene, scene_label};
+use anyhow::{Context, Result, bail};
+use deepfly_core::atomic::write_atomic;
+use deepfly_core::augment::Augmentation;
+use deepfly_core::config::DataConfig;
+use deepfly_core::convert::{self, LabelFormat};
+use deepfly_core::dataset::{
+    CheckLevel, Dataset, DatasetWriter, Label, LabelState, Provenance, Severity,
+};
+use deepfly_core::disparity::percentile;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+pub fn run(cmd: DataCommand) -> Result<ExitCode> {
+    match cmd {
+        DataCommand::Check { dataset, quick } => check(&dataset, quick),
+        DataCommand::Stats { dataset, json } => stats(&dataset, json).map(|_| ExitCode::SUCCESS),
+        DataCommand::Preview {
+            dataset,
+            output,
+            cols,
+            scale,
+            limit,
+            split,
+        } => preview(&dataset, &output, cols, scale, limit, split.as_deref())
+            .map(|_| ExitCode::SUCCESS),
+        DataCommand::Convert {
+            dataset,
+            to,
+            output,
+            from,
+            input,
+        } => match (to, output, from, input) {
+            (Some(f), Some(o), None, None) => export(&dataset, f, &o),
+            (None, None, Some(f), Some(i)) => import(&dataset, f, &i),
+            (Some(_), None, ..) => bail!("--to needs --output DIR"),
+            (None, _, Some(_), None) => bail!("--from needs --input PATH"),
+            _ => bail!("give either --to FORMAT --output DIR or --from FORMAT --input PATH"),
+        }
+        .map(|_| ExitCode::SUCCESS),
+        DataCommand::Augment {
+            dataset,
+            output,
+            config,
+            seed,
+            copies,
+        } => augment(&dataset, &output, &config, seed, copies).map(|_| ExitCode::SUCCESS),
+        DataCommand::Sample {
+            output,
+            count,
+            seed,
+            val_every,
+            unlabelled,
+            force,
+        } => make_sample(&output, count, seed, val_every, unlabelled, force)
+            .map(|_| ExitCode::SUCCESS),
+    }
+}
+
+fn open(dataset: &Path) -> Result<Dataset> {
+    Dataset::open(dataset).with_context(|| format!("opening dataset {}", dataset.display()))
+}
+
+/// `data check`: every problem, then a summary line; exit code 1 on errors.
+pub fn check(dataset: &Path, quick: bool) -> Result<ExitCode> {
+    let level = if quick {
+        CheckLevel::Headers
+    } else {
+        CheckLevel::Full
+    };
+    // The sample count is known only after the manifest is read; count ticks without a total.
+    let n = Dataset::check(dataset, CheckLevel::Headers)
+        .1
+        .samples
+        .max(1) as u64;
+    let progress = Progress::new(n, "checking");
+    let (_, report) = Dataset::check_with_progress(dataset, level, &|| progress.inc());
+    progress.finish();
+    for p in &report.problems {
+        println!("{p}");
+    }
+    println!(
+        "{}: {} samples, {} error(s), {} warning(s)",
+        dataset.display(),
+        report.samples,
+        report.errors(),
+        report.warnings()
+    );
+    Ok(
+        if report
+            .problems
+            .iter()
+            .any(|p| p.severity() == Severity::Error)
+        {
+            ExitCode::from(1)
+        } else {
+            ExitCode::SUCCESS
+        },
+    )
+}
+
+/// Five-number summary (nearest-rank percentiles).
+#[derive(Debug, Serialize, PartialEq)]
+pub struct Summary {
+    pub min: f32,
+    pub p25: f32,
+    pub median: f32,
+    pub p75: f32,
+    pub max: f32,
+}
+
+fn summary(values: &[f32]) -> Option<Summary> {
+    let mut v = values.to_vec();
+    Some(Summary {
+        min: percentile(&mut v, 0.0)?,
+        p25: percentile(&mut v, 25.0)?,
+        median: percentile(&mut v, 50.0)?,
+        p75: percentile(&mut v, 75.0)?,
+        max: percentile(&mut v, 100.0)?,
+    })
+}
+
+/// What `data stats` reports.
+#[derive(Debug, Serialize)]
+pub struct Stats {
+    pub name: String,
+    pub map_size: String,
+    pub samples: usize,
+    pub splits: BTreeMap<String, usize>,
+    pub states: BTreeMap<String, usize>,
+    pub flagged: usize,
+    /// Labelled/verified maps by number of boxes: [0, 1, 2, 3].
+    pub box_count_histogram: [usize; 4],
+    pub boxes: usize,
+    pub box_width_px: Option<Summary>,
+    pub box_height_px: Option<Summary>,
+    /// Box area as a fraction of the map.
+    pub box_area_frac: Option<Summary>,
+    /// Boxes whose centre is in the left / middle / right third of the map.
+    pub centre_thirds: [usize; 3],
+}
+
+pub fn compute_stats(ds: &Dataset) -> Stats {
+    let size = ds.size();
+    let mut splits = BTreeMap::new();
+    let mut states: BTreeMap<String, usize> = ["unlabelled", "labelled", "verified"]
+        .iter()
+        .map(|s| (s.to_string(), 0))
+        .collect();
+    let mut hist = [0usize; 4];
+    let (mut ws, mut hs, mut areas) = (vec![], vec![], vec![]);
+    let mut thirds = [0usize; 3];
+    let mut flagged = 0;
+    for s in ds.samples() {
+        *splits.entry(s.split.clone()).or_insert(0) += 1;
+        *states
+            .entry(s.label.state.as_str().to_string())
+            .or_insert(0) += 1;
+        flagged += s.label.flagged as usize;
+        if !s.label.state.has_answer() {
+            continue;
+        }
+        hist[s.label.boxes.len().min(3)] += 1;
+        for b in &s.label.boxes {
+            ws.push(b.width());
+            hs.push(b.height());
+            areas.push(b.area() / (size.w() * size.h()));
+            let third = ((b.centre().0 / size.w()) * 3.0).floor().clamp(0.0, 2.0) as usize;
+            thirds[third] += 1;
+        }
+    }
+    Stats {
+        name: ds.manifest.name.clone(),
+        map_size: size.to_string(),
+        samples: ds.samples().len(),
+        splits,
+        states,
+        flagged,
+        box_count_histogram: hist,
+        boxes: ws.len(),
+        box_width_px: summary(&ws),
+        box_height_px: summary(&hs),
+        box_area_frac: summary(&areas),
+        centre_thirds: thirds,
+    }
+}
+
+fn stats(dataset: &Path, json: bool) -> Result<()> {
+    let ds = open(dataset)?;
+    let s = compute_stats(&ds);
+    if json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(());
+    }
+    println!(
+        "dataset {} ({}), maps {}",
+        s.name,
+        dataset.display(),
+        s.map_size
+    );
+    println!("samples {}  splits {}", s.samples, fmt_map(&s.splits));
+    println!("states  {}  flagged {}", fmt_map(&s.states), s.flagged);
+    let labelled: usize = s.box_count_histogram.iter().sum();
+    println!("boxes per labelled map ({labelled} maps):");
+    for (k, n) in s.box_count_histogram.iter().enumerate() {
+        let bar = "#".repeat((40 * n).checked_div(labelled).unwrap_or(0));
+        let what = if k == 0 { " (no navigable space)" } else { "" };
+        println!("  {k}: {n:5} {bar}{what}");
+    }
+    println!(
+        "boxes {}  centres in left/middle/right third {:?}",
+        s.boxes, s.centre_thirds
+    );
+    for (name, v, unit) in [
+        ("width", &s.box_width_px, "px"),
+        ("height", &s.box_height_px, "px"),
+        ("area", &s.box_area_frac, "of map"),
+    ] {
+        if let Some(v) = v {
+            println!(
+                "  {name:6} min {:.3}  p25 {:.3}  median {:.3}  p75 {:.3}  max {:.3} {unit}",
+                v.min, v.p25, v.median, v.p75, v.max
+            );
+        }
+    }
+    Ok(())
+}
+
+fn fmt_map(m: &BTreeMap<String, usize>) -> String {
+    m.iter()
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn preview(
+    dataset: &Path,
+    output: &Path,
+    cols: u32,
+    scale: f32,
+    limit: usize,
+    split: Option<&str>,
+) -> Result<()> {
+    if !(scale.is_finite() && scale > 0.0 && scale <= 4.0) {
+        bail!("--scale must be in (0, 4], got {scale}");
+    }
+    let ds = open(dataset)?;
+    let chosen: Vec<_> = ds
+        .samples()
+        .iter()
+        .filter(|s| split.is_none_or(|sp| s.split == sp))
+        .take(limit)
+        .collect();
+    if chosen.is_empty() {
+        bail!(
+            "{}: no samples to preview{}",
+            dataset.display(),
+            split
+                .map(|s| format!(" in split `{s}`"))
+                .unwrap_or_default()
+        );
+    }
+    let items: Vec<(String, image::GrayImage, Label)> = chosen
+        .par_iter()
+        .map(|s| Ok((s.id.clone(), ds.load_map(&s.id)?, s.label.clone())))
+        .collect::<Result<_, deepfly_core::dataset::DatasetError>>()?;
+    let sheet = crate::preview::contact_sheet(&items, ds.size(), cols, scale);
+    write_png_rgb(output, &sheet)?;
+    println!(
+        "wrote {} ({} maps, {}x{})",
+        output.display(),
+        items.len(),
+        sheet.width(),
+        sheet.height()
+    );
+    Ok(())
+}
+
+/// Writes an RGB PNG atomically, creating the folder.
+pub fn write_png_rgb(path: &Path, img: &image::RgbImage) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut buf = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png)?;
+    write_atomic(path, &buf).with_context(|| format!("writing {}", path.display()))
+}
+
+fn export(dataset: &Path, format: LabelFormat, out: &Path) -> Result<()> {
+    let ds = open(dataset)?;
+    let s = convert::export(&ds, format, out)
+        .with_context(|| format!("exporting {format} to {}", out.display()))?;
+    println!(
+        "exported {} maps ({} boxes) as {format} to {}; {} unlabelled maps left out",
+        s.maps,
+        s.boxes,
+        out.display(),
+        s.skipped_unlabelled
+    );
+    Ok(())
+}
+
+fn import(dataset: &Path, format: LabelFormat, input: &Path) -> Result<()> {
+    let mut ds = open(dataset)?;
+    let s = convert::import(&mut ds, format, input)
+        .with_context(|| format!("importing {format} labels from {}", input.display()))?;
+    println!(
+        "imported {format} labels into {}: {} written, {} unchanged",
+        dataset.display(),
+        s.written,
+        s.unchanged
+    );
+    Ok(())
+}
+
+fn augment(dataset: &Path, output: &Path, config: &Path, seed: u64, copies: u64) -> Result<()> {
+    let cfg = DataConfig::load(config)?;
+    let ds = open(dataset)?;
+    let labelled: Vec<_> = ds
+        .samples()
+        .iter()
+        .filter(|s| s.label.state.has_answer())
+        .collect();
+    if labelled.is_empty() {
+        bail!("{}: no labelled maps to augment", dataset.display());
+    }
+    let mut w = DatasetWriter::create(
+        output,
+        &format!("{}-augmented", ds.manifest.name),
+        ds.size(),
+        false,
+        Provenance {
+            source: format!("augment:{}", ds.manifest.name),
+            command: Some(format!(
+                "dftrain data augment {} -o {} --config {} --seed {seed} --copies {copies}",
+                dataset.display(),
+                output.display(),
+                config.display()
+            )),
+            description: Some(
+                "mirrored / Gaussian-smoothed copies (paper §4.3), for inspection".into(),
+            ),
+        },
+    )?;
+    let progress = Progress::new(labelled.len() as u64 * copies, "augmenting");
+    for (index, s) in labelled.iter().enumerate() {
+        let map = ds.load_map(&s.id)?;
+        for copy in 0..copies {
+            let a = Augmentation::draw(&cfg.augment, seed, copy, index as u64);
+            let (m, boxes) = a.apply(&map, &s.label.boxes);
+            let what = match (a.mirror, a.sigma) {
+                (false, None) => "unchanged".to_string(),
+                (true, None) => "mirrored".to_string(),
+                (false, Some(sg)) => format!("smoothed sigma {sg:.2}"),
+                (true, Some(sg)) => format!("mirrored, smoothed sigma {sg:.2}"),
+            };
+            let label = Label {
+                state: s.label.state,
+                boxes,
+                note: format!("{}: {what}", s.id),
+                ..Label::default()
+            };
+            w.add(&format!("{}_a{copy}", s.id), &s.split, &m, None, &label)?;
+            progress.inc();
+        }
+    }
+    progress.finish();
+    let out = w.finish()?;
+    println!(
+        "wrote {} augmented maps to {}",
+        out.samples().len(),
+        output.display()
+    );
+    Ok(())
+}
+
+/// Generates the procedural sample into a fresh folder beside `output`, then moves it in
+/// place, so an existing dataset is replaced only when the new one is complete.
+pub fn make_sample(
+    output: &Path,
+    count: u64,
+    seed: u64,
+    val_every: u64,
+    unlabelled: u64,
+    force: bool,
+) -> Result<()> {
+    if output.join("manifest.json").exists() && !force {
+        bail!(
+            "{} already holds a dataset; pass --force to replace it",
+            output.display()
+        );
+    }
+    if count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let spec = SampleSpec::default();
+    let name = output
+        .file_name()
+        .map_or("sample".into(), |n| n.to_string_lossy().into_owned());
+    let staging = sibling(output, ".new");
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging)
+            .with_context(|| format!("removing {}", staging.display()))?;
+    }
+    let mut w = DatasetWriter::create(
+        &staging,
+        &name,
+        spec.size,
+        true,
+        Provenance {
+            source: "synthetic-shapes".into(),
+            command: Some(format!(
+                "dftrain data sample -o {} --count {count} --seed {seed} --val-every {val_every} --unlabelled {unlabelled}",
+                output.display()
+            )),
+            description: Some(format!(
+                "procedural scenes ({}) seen by the Bebop 1 camera at a 20-30 cm baseline; boxes by the \
+                 generator's free-space rule (near < {} m, margin {} px); the last {unlabelled} maps left unlabelled",
+                crate::sample::KINDS.join(", "),
+                spec.near_m,
+                spec.margin_px
+            )),
+        },
+    )?;
+    let progress = Progress::new(count, "generating");
+    let scenes: Vec<_> = (0..count)
+        .into_par_iter()
+        .map(|i| {
+            let s = scene(&spec, seed, i);
+            progress.inc();
+            s
+        })
+        .collect();
+    progress.finish();
+    for (i, s) in scenes.iter().enumerate() {
+        let i = i as u64;
+        let split = if val_every > 0 && i % val_every == val_every - 1 {
+            "val"
+        } else {
+            "train"
+        };
+        let label = scene_label(s, i + unlabelled >= count);
+        w.add(
+            &format!("{i:06}"),
+            split,
+            &s.map,
+            Some(&s.disparity),
+            &label,
+        )?;
+    }
+    let ds = w.finish()?;
+    if output.exists() {
+        let old = sibling(output, ".old");
+        std::fs::rename(output, &old)
+            .with_context(|| format!("moving {} aside", output.display()))?;
+        std::fs::rename(&staging, output)
+            .with_context(|| format!("moving {} in place", staging.display()))?;
+        std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
+    } else {
+        std::fs::rename(&staging, output)
+            .with_context(|| format!("moving {} in place", staging.display()))?;
+    }
+    let labelled = ds
+        .samples()
+        .iter()
+        .filter(|s| s.label.state == LabelState::Labelled)
+        .count();
+    println!(
+        "wrote {} maps ({labelled} labelled) to {}",
+        ds.samples().len(),
+        output.display()
+    );
+    Ok(())
+}
+
+fn sibling(path: &Path, suffix: &str) -> PathBuf {
+    let mut name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_else(|| "dataset".into());
+    name.push(suffix);
+    path.with_file_name(name)
+}

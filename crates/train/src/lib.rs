@@ -1,0 +1,9 @@
+//! dftrain: datasets (`dftrain data ...`); the Burn model and training come next (paper §4).
+
+pub mod cli;
+pub mod data;
+pub mod preview;
+pub mod progress;
+pub mod sample;
+
+pub use cli::run;
