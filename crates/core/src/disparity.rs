@@ -266,14 +266,14 @@ mod tests {
     #[test]
     fn u16_round_trip() {
         let size = FrameSize::new(3, 2);
-        let m =
-            DisparityMap::new(size, vec![0.0, 1.5, 63.99609375, f32::NAN, -2.0, 300.0]).unwrap();
+        let m = DisparityMap::new(size, vec![0.0, 1.5, 16383.0 / 256.0, f32::NAN, -2.0, 300.0])
+            .unwrap();
         let v = m.to_u16();
-        // 0 -> 1 (kept distinct from "none"), 1.5*256 = 384, 63.99609375*256 = 16383.
+        // 0 -> 1 (kept distinct from "none"), 1.5*256 = 384, (16383/256)*256 = 16383.
         assert_eq!(v, vec![1, 384, 16383, 0, 0, 65535]);
         let back = DisparityMap::from_u16(size, &v).unwrap();
         assert_eq!(back.data[1], 1.5);
-        assert_eq!(back.data[2], 63.99609375);
+        assert_eq!(back.data[2], 16383.0 / 256.0);
         assert!(back.data[3].is_infinite());
     }
 }

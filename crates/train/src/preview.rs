@@ -132,3 +132,47 @@ pub fn contact_sheet(
     }
     sheet
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overlay_draws_boxes_in_slot_colours_and_the_waypoint() {
+        let frame = FrameSize::new(200, 100);
+        let map = GrayImage::new(200, 100);
+        let small = NavBox {
+            x0: 10.0,
+            y0: 10.0,
+            x1: 40.0,
+            y1: 40.0,
+        };
+        let big = NavBox {
+            x0: 100.0,
+            y0: 20.0,
+            x1: 180.0,
+            y1: 80.0,
+        };
+        let img = overlay(&map, &[small, big], frame, 1.0);
+        // Left edges of the two boxes, below their number tags (20 px tall).
+        assert_eq!(*img.get_pixel(10, 30), SLOT_COLOURS[0]);
+        assert_eq!(*img.get_pixel(101, 60), SLOT_COLOURS[1]);
+        // Waypoint: centre of the bigger box (140, 50), a ring of radius 6-8.
+        assert_eq!(*img.get_pixel(147, 50), Rgb([255, 200, 0]));
+        assert_eq!(*img.get_pixel(140, 50), Rgb([0, 0, 0]));
+        // Inside a box, away from edges, the map shows through.
+        assert_eq!(*img.get_pixel(25, 32), Rgb([0, 0, 0]));
+    }
+
+    #[test]
+    fn text_uses_the_font_bitmap() {
+        // font8x8's '1' row 0 is 0x0C: columns 2 and 3 lit.
+        let mut img = RgbImage::new(8, 8);
+        draw_text(&mut img, 0, 0, 1, Rgb([255, 255, 255]), "1");
+        let row0: Vec<bool> = (0..8).map(|x| img.get_pixel(x, 0).0[0] == 255).collect();
+        assert_eq!(
+            row0,
+            vec![false, false, true, true, false, false, false, false]
+        );
+    }
+}

@@ -39,7 +39,7 @@ impl Progress {
             // Plain lines only for jobs long enough to want them.
             None if self.total >= 100 => {
                 let step = (self.total / 10).max(1);
-                if n % step == 0 || n == self.total {
+                if n.is_multiple_of(step) || n == self.total {
                     eprintln!("{}: {n}/{}", self.what, self.total);
                 }
             }

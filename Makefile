@@ -1,0 +1,41 @@
+# deepfly: two commands set everything up on a fresh machine.
+#   make demo   the main job on the bundled default (for now: check, summarise and preview datasets/sample)
+#   make test   exactly what CI runs: format check, clippy -D warnings, every test
+#   make bench  benchmarks, writing target/bench/*.json and *.md
+
+CARGO ?= cargo
+DEMO_OUT ?= target/demo
+
+.PHONY: all demo test fmt clippy unit bench sample clean
+
+all: test
+
+demo:
+	$(CARGO) build -p deepfly-train --bin dftrain
+	./target/debug/dftrain data check datasets/sample
+	./target/debug/dftrain data stats datasets/sample
+	./target/debug/dftrain data preview datasets/sample -o $(DEMO_OUT)/sample-sheet.png
+	@echo "demo: open $(DEMO_OUT)/sample-sheet.png"
+
+test: fmt clippy unit
+
+fmt:
+	$(CARGO) fmt --all -- --check
+
+clippy:
+	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
+
+unit:
+	$(CARGO) test --workspace --locked
+
+# Re-creates the checked-in sample (a test checks that this reproduces it byte for byte).
+sample:
+	$(CARGO) run -p deepfly-train --bin dftrain -- data sample -o datasets/sample --count 36 --seed 7 --val-every 6 --unlabelled 4 --force
+
+bench:
+	python3 -c "import numpy" 2>/dev/null || python3 -m pip install --quiet numpy
+	$(CARGO) bench -p deepfly-core --bench core --locked
+	@echo "bench: see target/bench/core.md"
+
+clean:
+	$(CARGO) clean

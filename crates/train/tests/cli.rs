@@ -1,0 +1,331 @@
+//! dftrain data end to end, as a user runs it.
+
+use deepfly_core::dataset::{Dataset, LabelState};
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .unwrap()
+}
+
+fn dftrain(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dftrain"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    fs::create_dir_all(to).unwrap();
+    for e in fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let p = e.path();
+        if p.is_dir() {
+            copy_dir(&p, &to.join(e.file_name()));
+        } else {
+            fs::copy(&p, to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+fn files(root: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in fs::read_dir(root).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(files(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The checked-in sample is exactly what its documented command makes.
+#[test]
+fn sample_dataset_is_reproducible() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&fs::read(repo().join("datasets/sample/manifest.json")).unwrap())
+            .unwrap();
+    let command = manifest["provenance"]["command"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let args: Vec<&str> = command.split_whitespace().skip(1).collect();
+    assert_eq!(args[..3], ["data", "sample", "-o"]);
+    let o = dftrain(dir.path(), &args);
+    assert!(o.status.success(), "{}", text(&o));
+    let (ours, theirs) = (
+        repo().join("datasets/sample"),
+        dir.path().join("datasets/sample"),
+    );
+    let a: Vec<_> = files(&ours)
+        .iter()
+        .map(|p| p.strip_prefix(&ours).unwrap().to_path_buf())
+        .collect();
+    let b: Vec<_> = files(&theirs)
+        .iter()
+        .map(|p| p.strip_prefix(&theirs).unwrap().to_path_buf())
+        .collect();
+    assert_eq!(a, b);
+    for rel in a {
+        assert!(
+            fs::read(ours.join(&rel)).unwrap() == fs::read(theirs.join(&rel)).unwrap(),
+            "{} differs",
+            rel.display()
+        );
+    }
+    // Refuses to overwrite without --force.
+    let o = dftrain(dir.path(), &args);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("pass --force"), "{}", text(&o));
+}
+
+#[test]
+fn check_lists_problems_and_sets_the_exit_code() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    copy_dir(&repo().join("datasets/sample"), &ds);
+    let o = dftrain(dir.path(), &["data", "check", "ds"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("ds: 36 samples, 0 error(s), 0 warning(s)"),
+        "{}",
+        text(&o)
+    );
+    fs::remove_file(ds.join("maps/000003.png")).unwrap();
+    fs::write(
+        ds.join("labels/000001.json"),
+        "{\"state\": \"labelled\", \"boxes\": [{\"x0\": 1}]}",
+    )
+    .unwrap();
+    let o = dftrain(dir.path(), &["data", "check", "ds"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let out = text(&o);
+    assert!(
+        out.contains("error: ds/labels/000001.json: malformed JSON at line 1"),
+        "{out}"
+    );
+    assert!(out.contains("missing field `y0`"), "{out}");
+    assert!(
+        out.contains("error: ds/maps/000003.png: missing map for sample `000003`"),
+        "{out}"
+    );
+    assert!(out.contains("36 samples, 2 error(s)"), "{out}");
+    // Other commands refuse a broken dataset with the same list, not a panic.
+    let o = dftrain(dir.path(), &["data", "stats", "ds"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        text(&o).contains("missing map for sample `000003`"),
+        "{}",
+        text(&o)
+    );
+    // Not a dataset at all.
+    let o = dftrain(dir.path(), &["data", "check", "nowhere"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        text(&o).contains("nowhere/manifest.json: cannot read"),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn stats_json_counts() {
+    let o = dftrain(&repo(), &["data", "stats", "datasets/sample", "--json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // Counted independently from the label files.
+    let ds = Dataset::open(repo().join("datasets/sample")).unwrap();
+    let mut hist = [0u64; 4];
+    let mut boxes = 0;
+    for s in ds.samples().iter().filter(|s| s.label.state.has_answer()) {
+        hist[s.label.boxes.len()] += 1;
+        boxes += s.label.boxes.len() as u64;
+    }
+    assert_eq!(v["samples"], 36);
+    assert_eq!(v["states"]["unlabelled"], 4);
+    assert_eq!(v["splits"]["val"], 6);
+    assert_eq!(v["box_count_histogram"], serde_json::json!(hist));
+    assert_eq!(v["boxes"], boxes);
+    // The sample has every count, including "no navigable space".
+    assert!(hist.iter().all(|&n| n > 0), "{hist:?}");
+}
+
+#[test]
+fn preview_draws_a_sheet() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sheet.png");
+    let o = dftrain(
+        &repo(),
+        &[
+            "data",
+            "preview",
+            "datasets/sample",
+            "-o",
+            out.to_str().unwrap(),
+            "--cols",
+            "4",
+            "--scale",
+            "0.25",
+            "--limit",
+            "8",
+        ],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let img = image::open(&out).unwrap().to_rgb8();
+    // 4 tiles of 160x92 with 4 px padding: 4 * 164 + 4 = 660 wide; 2 rows of 92 + 14 + 4.
+    assert_eq!((img.width(), img.height()), (660, 2 * 110 + 4));
+    let o = dftrain(
+        &repo(),
+        &[
+            "data",
+            "preview",
+            "datasets/sample",
+            "-o",
+            "x.png",
+            "--scale=-1",
+        ],
+    );
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--scale must be in (0, 4], got -1"),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn convert_round_trip_through_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    copy_dir(&repo().join("datasets/sample"), &ds);
+    for f in ["coco", "yolo", "voc"] {
+        let o = dftrain(dir.path(), &["data", "convert", "ds", "--to", f, "-o", f]);
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("exported 32 maps"), "{}", text(&o));
+        let input = if f == "coco" {
+            "coco/annotations.json"
+        } else {
+            f
+        };
+        let o = dftrain(
+            dir.path(),
+            &["data", "convert", "ds", "--from", f, "-i", input],
+        );
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("0 written, 32 unchanged"), "{}", text(&o));
+    }
+    // Label files are byte-identical to the originals.
+    for p in files(&repo().join("datasets/sample/labels")) {
+        let name = p.file_name().unwrap();
+        assert_eq!(
+            fs::read(&p).unwrap(),
+            fs::read(ds.join("labels").join(name)).unwrap()
+        );
+    }
+    let o = dftrain(
+        dir.path(),
+        &["data", "convert", "ds", "--to", "xml", "-o", "x"],
+    );
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("unknown label format `xml`"),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn augment_mirrors_labels_with_maps() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = repo().join("configs/data.toml");
+    let o = dftrain(
+        &repo(),
+        &[
+            "data",
+            "augment",
+            "datasets/sample",
+            "-o",
+            dir.path().join("aug").to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--seed",
+            "3",
+        ],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let src = Dataset::open(repo().join("datasets/sample")).unwrap();
+    let aug = Dataset::open(dir.path().join("aug")).unwrap();
+    assert_eq!(aug.samples().len(), 32);
+    let mut mirrored = 0;
+    for s in aug.samples() {
+        let id = s.id.strip_suffix("_a0").unwrap();
+        let orig = src.sample(id).unwrap();
+        assert_eq!(s.label.state, LabelState::Labelled);
+        if s.label.note.contains("mirrored") {
+            mirrored += 1;
+            // Mirrored by hand: x -> 640 - x, slots re-sorted (reverse order).
+            let want: Vec<_> = orig
+                .label
+                .boxes
+                .iter()
+                .rev()
+                .map(|b| (640.0 - b.x1, b.y0, 640.0 - b.x0, b.y1))
+                .collect();
+            let got: Vec<_> = s
+                .label
+                .boxes
+                .iter()
+                .map(|b| (b.x0, b.y0, b.x1, b.y1))
+                .collect();
+            assert_eq!(got, want, "{}", s.id);
+            let (m, a) = (src.load_map(id).unwrap(), aug.load_map(&s.id).unwrap());
+            if !s.label.note.contains("smoothed") {
+                assert_eq!(a.get_pixel(0, 100), m.get_pixel(639, 100));
+            }
+        } else {
+            assert_eq!(s.label.boxes, orig.label.boxes);
+        }
+    }
+    assert!(
+        mirrored > 5 && mirrored < 27,
+        "{mirrored} of 32 mirrored at p = 0.5"
+    );
+    // A config with an unknown key is refused with file, line and key.
+    let bad = dir.path().join("bad.toml");
+    fs::write(&bad, "[augment]\nmirror_prob = 0.5\n").unwrap();
+    let o = dftrain(
+        &repo(),
+        &[
+            "data",
+            "augment",
+            "datasets/sample",
+            "-o",
+            dir.path().join("aug2").to_str().unwrap(),
+            "--config",
+            bad.to_str().unwrap(),
+        ],
+    );
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("bad.toml:2:1: key `augment.mirror_prob`: unknown field `mirror_prob`"),
+        "{}",
+        text(&o)
+    );
+}
