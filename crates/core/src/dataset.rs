@@ -15,8 +15,10 @@
 //! rewritten.
 
 use crate::atomic::{write_atomic, write_if_changed};
+use crate::augment::Augmentation;
 use crate::boxes::{BoxError, FrameSize, MAX_BOXES, NavBox, is_strictly_left_to_right};
 use crate::disparity::DisparityMap;
+use crate::target::{Target, TargetConfig, encode};
 use image::{GrayImage, ImageDecoder, ImageReader};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -51,6 +53,26 @@ pub struct Manifest {
     pub provenance: Provenance,
     /// Sample ids per split name ("train", "val", ...); each id in exactly one split.
     pub splits: BTreeMap<String, Vec<String>>,
+}
+
+impl Manifest {
+    /// Reads `root/manifest.json` without checking the rest of the dataset.
+    pub fn read(root: &Path) -> Result<Manifest, DatasetError> {
+        let path = root.join(MANIFEST);
+        let bytes = std::fs::read(&path).map_err(io_err(&path))?;
+        serde_json::from_slice(&bytes).map_err(|e| DatasetError::Invalid {
+            root: root.to_path_buf(),
+            problems: vec![Problem {
+                path,
+                kind: json_problem(&e),
+            }],
+        })
+    }
+
+    /// Samples listed over all splits.
+    pub fn sample_count(&self) -> usize {
+        self.splits.values().map(|v| v.len()).sum()
+    }
 }
 
 /// Where a dataset came from.
@@ -286,6 +308,8 @@ pub enum DatasetError {
     Exists { path: PathBuf },
     #[error("sample id `{0}`: {1}")]
     BadSample(String, ProblemKind),
+    #[error("sample `{0}` is not labelled yet, so it has no target")]
+    Unlabelled(String),
 }
 
 fn list(problems: &[Problem]) -> String {
@@ -320,6 +344,22 @@ pub struct Sample {
     pub id: String,
     pub split: String,
     pub label: Label,
+}
+
+/// A training example built from a sample by [`Dataset::example`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Example {
+    pub id: String,
+    /// The 8-bit map after augmentation.
+    pub map: GrayImage,
+    /// Its boxes after augmentation, left to right.
+    pub boxes: Vec<NavBox>,
+    /// The regression target.
+    pub target: Target,
+    /// The counting head's class: the number of boxes.
+    pub count: usize,
+    /// What was applied.
+    pub augmentation: Augmentation,
 }
 
 /// How much `check` reads.
@@ -672,6 +712,51 @@ impl Dataset {
         self.index.get(id).map(|&i| &self.samples[i])
     }
 
+    /// Split names, sorted.
+    pub fn split_names(&self) -> Vec<&str> {
+        self.manifest.splits.keys().map(|s| s.as_str()).collect()
+    }
+
+    /// The labelled or verified samples of `split` (all splits for `None`), in manifest order:
+    /// what training and evaluation read.
+    pub fn answered(&self, split: Option<&str>) -> Vec<&Sample> {
+        self.samples
+            .iter()
+            .filter(|s| s.label.state.has_answer() && split.is_none_or(|sp| s.split == sp))
+            .collect()
+    }
+
+    /// One training example: the map with `aug` applied, its boxes (left to right), the
+    /// 12-number target (§4.2) and the count class (§6.1).
+    pub fn example(
+        &self,
+        id: &str,
+        target: &TargetConfig,
+        aug: &Augmentation,
+    ) -> Result<Example, DatasetError> {
+        let sample = self
+            .sample(id)
+            .ok_or_else(|| DatasetError::UnknownSample(id.to_string()))?;
+        if !sample.label.state.has_answer() {
+            return Err(DatasetError::Unlabelled(id.to_string()));
+        }
+        let map = self.load_map(id)?;
+        let (map, boxes) = aug.apply(&map, &sample.label.boxes);
+        let t =
+            encode(&boxes, self.size(), target.units).map_err(|e| DatasetError::InvalidLabel {
+                path: self.label_path(id),
+                kinds: vec![ProblemKind::BadBox { index: 0, error: e }],
+            })?;
+        Ok(Example {
+            id: id.to_string(),
+            count: boxes.len(),
+            map,
+            boxes,
+            target: t,
+            augmentation: *aug,
+        })
+    }
+
     pub fn map_path(&self, id: &str) -> PathBuf {
         self.root.join("maps").join(format!("{id}.png"))
     }
@@ -915,6 +1000,71 @@ pub fn write_manifest(path: &Path, manifest: &Manifest) -> Result<(), DatasetErr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn examples_carry_augmented_targets() {
+        let dir = tempfile::tempdir().unwrap();
+        let size = FrameSize::new(100, 50);
+        let mut w = DatasetWriter::create(
+            dir.path(),
+            "t",
+            size,
+            false,
+            Provenance {
+                source: "test".into(),
+                command: None,
+                description: None,
+            },
+        )
+        .unwrap();
+        let map = GrayImage::from_fn(100, 50, |x, _| image::Luma([x as u8]));
+        let a = NavBox {
+            x0: 0.0,
+            y0: 0.0,
+            x1: 20.0,
+            y1: 10.0,
+        };
+        let b = NavBox {
+            x0: 50.0,
+            y0: 5.0,
+            x1: 90.0,
+            y1: 45.0,
+        };
+        w.add("a", "train", &map, None, &Label::labelled(vec![b, a]))
+            .unwrap();
+        w.add("u", "val", &map, None, &Label::default()).unwrap();
+        let ds = w.finish().unwrap();
+        let cfg = TargetConfig::default();
+        let plain = ds.example("a", &cfg, &Augmentation::default()).unwrap();
+        assert_eq!(
+            plain.target,
+            [0., 0., 20., 10., 50., 5., 90., 45., 0., 0., 0., 0.]
+        );
+        assert_eq!(plain.count, 2);
+        let m = ds
+            .example(
+                "a",
+                &cfg,
+                &Augmentation {
+                    mirror: true,
+                    sigma: None,
+                },
+            )
+            .unwrap();
+        // Mirrored by hand in a 100 px map: b -> (10, 5, 50, 45), a -> (80, 0, 100, 10); b first.
+        assert_eq!(
+            m.target,
+            [10., 5., 50., 45., 80., 0., 100., 10., 0., 0., 0., 0.]
+        );
+        assert_eq!(m.map.get_pixel(0, 0).0[0], 99);
+        assert!(matches!(
+            ds.example("u", &cfg, &Augmentation::default()),
+            Err(DatasetError::Unlabelled(_))
+        ));
+        assert_eq!(ds.answered(None).len(), 1);
+        assert_eq!(ds.answered(Some("val")).len(), 0);
+        assert_eq!(ds.split_names(), vec!["train", "val"]);
+    }
 
     #[test]
     fn ids_that_are_safe_file_names() {

@@ -9,7 +9,7 @@ use deepfly_core::augment::Augmentation;
 use deepfly_core::config::DataConfig;
 use deepfly_core::convert::{self, LabelFormat};
 use deepfly_core::dataset::{
-    CheckLevel, Dataset, DatasetWriter, Label, LabelState, Provenance, Severity,
+    CheckLevel, Dataset, DatasetWriter, Label, LabelState, Manifest, Provenance, Severity,
 };
 use deepfly_core::disparity::percentile;
 use rayon::prelude::*;
@@ -75,11 +75,7 @@ pub fn check(dataset: &Path, quick: bool) -> Result<ExitCode> {
     } else {
         CheckLevel::Full
     };
-    // The sample count is known only after the manifest is read; count ticks without a total.
-    let n = Dataset::check(dataset, CheckLevel::Headers)
-        .1
-        .samples
-        .max(1) as u64;
+    let n = Manifest::read(dataset).map_or(0, |m| m.sample_count()) as u64;
     let progress = Progress::new(n, "checking");
     let (_, report) = Dataset::check_with_progress(dataset, level, &|| progress.inc());
     progress.finish();

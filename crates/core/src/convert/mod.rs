@@ -288,6 +288,20 @@ pub(crate) fn num(v: f64) -> String {
     format!("{v}")
 }
 
+/// Files in `dir` ending in `.ext`, sorted, except `skip`.
+pub(crate) fn list_files(dir: &Path, ext: &str, skip: &str) -> Result<Vec<PathBuf>, ConvertError> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.extension().is_some_and(|e| e == ext) && p.file_name().is_some_and(|n| n != skip)
+        })
+        .collect();
+    paths.sort();
+    Ok(paths)
+}
+
 /// The file stem of a path-like name ("maps/000001.png" → "000001").
 pub(crate) fn stem(name: &str) -> String {
     let base = name.rsplit(['/', '\\']).next().unwrap_or(name);

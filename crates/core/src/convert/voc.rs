@@ -3,7 +3,8 @@
 //! x1 = 10) is `xmin = 1, xmax = 10`.
 
 use super::{
-    CATEGORY, ConvertError, ImportProblem, Imported, corners, io_err, make_box, num, stem,
+    CATEGORY, ConvertError, ImportProblem, Imported, corners, io_err, list_files, make_box, num,
+    stem,
 };
 use crate::atomic::write_atomic;
 use crate::boxes::FrameSize;
@@ -108,13 +109,7 @@ pub(super) fn read(
     size: FrameSize,
     problems: &mut Vec<ImportProblem>,
 ) -> Result<Vec<Imported>, ConvertError> {
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(input)
-        .map_err(io_err(input))?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "xml"))
-        .collect();
-    paths.sort();
+    let paths = list_files(input, "xml", "")?;
     let mut items = Vec::new();
     for path in paths {
         let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;

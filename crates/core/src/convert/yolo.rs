@@ -2,7 +2,8 @@
 //! and `classes.txt` naming the classes.
 
 use super::{
-    CATEGORY, ConvertError, ImportProblem, Imported, corners, io_err, make_box, num, stem,
+    CATEGORY, ConvertError, ImportProblem, Imported, corners, io_err, list_files, make_box, num,
+    stem,
 };
 use crate::atomic::write_atomic;
 use crate::boxes::FrameSize;
@@ -57,16 +58,7 @@ pub(super) fn read(
         .find_map(|p| std::fs::read_to_string(p).ok())
         .and_then(|t| t.lines().position(|l| l.trim() == CATEGORY))
         .unwrap_or(0);
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .map_err(io_err(&dir))?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.extension().is_some_and(|e| e == "txt")
-                && p.file_name().is_some_and(|n| n != "classes.txt")
-        })
-        .collect();
-    paths.sort();
+    let paths = list_files(&dir, "txt", "classes.txt")?;
     let (w, h) = (size.width as f64, size.height as f64);
     let mut items = Vec::new();
     for path in paths {
