@@ -8,7 +8,8 @@
 //! - [`dataset`]: the on-disk dataset format, its loader and checker;
 //! - [`convert`]: COCO / YOLO / Pascal VOC import and export;
 //! - [`config`]: TOML config files with precise errors;
-//! - [`atomic`]: atomic writes.
+//! - [`atomic`]: atomic writes;
+//! - [`draw`]: maps with boxes and waypoints as pictures.
 
 pub mod atomic;
 pub mod augment;
@@ -17,6 +18,7 @@ pub mod config;
 pub mod convert;
 pub mod dataset;
 pub mod disparity;
+pub mod draw;
 pub mod target;
 pub mod waypoint;
 

@@ -267,7 +267,7 @@ fn preview(
         .par_iter()
         .map(|s| Ok((s.id.clone(), ds.load_map(&s.id)?, s.label.clone())))
         .collect::<Result<_, deepfly_core::dataset::DatasetError>>()?;
-    let sheet = crate::preview::contact_sheet(&items, ds.size(), cols, scale);
+    let sheet = deepfly_core::draw::contact_sheet(&items, ds.size(), cols, scale);
     write_png_rgb(output, &sheet)?;
     println!(
         "wrote {} ({} maps, {}x{})",

@@ -2,7 +2,6 @@
 
 pub mod cli;
 pub mod data;
-pub mod preview;
 pub mod progress;
 pub mod sample;
 

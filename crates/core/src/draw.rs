@@ -1,15 +1,16 @@
-//! Contact sheets: maps with their boxes, slot numbers and waypoint drawn.
+//! Pictures of maps with their boxes: slot colours and numbers, the waypoint, contact sheets.
+//! One look for every tool (dftrain previews, dfinfer's recorded overlays, dfannotate's
+//! thumbnails), so slot 0 is the same red everywhere.
 
-use deepfly_core::FrameSize;
-use deepfly_core::boxes::NavBox;
-use deepfly_core::dataset::{Label, LabelState};
-use deepfly_core::waypoint::{Waypoint, choose_waypoint};
+use crate::boxes::{FrameSize, NavBox};
+use crate::dataset::{Label, LabelState};
+use crate::waypoint::{Waypoint, choose_waypoint};
 use font8x8::UnicodeFonts;
 use image::{GrayImage, Rgb, RgbImage, imageops};
 use imageproc::drawing::{draw_filled_rect_mut, draw_hollow_circle_mut, draw_hollow_rect_mut};
 use imageproc::rect::Rect;
 
-/// Slot colours: 0 red, 1 green, 2 blue (as in the paper's figures, left to right).
+/// Slot colours, left to right: 0 red, 1 green, 2 blue.
 pub const SLOT_COLOURS: [Rgb<u8>; 3] =
     [Rgb([230, 40, 40]), Rgb([40, 200, 60]), Rgb([60, 120, 255])];
 
