@@ -95,6 +95,117 @@ impl DisparityMap {
     }
 }
 
+/// Why a PFM file cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum PfmError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: not a greyscale PFM: {reason}", path.display())]
+    Format {
+        path: std::path::PathBuf,
+        reason: String,
+    },
+}
+
+/// Parses greyscale PFM bytes (`Pf`, width height, scale: negative = little-endian; rows
+/// bottom-to-top, as Middlebury and `../shared/stereo` store them). Non-finite values are kept
+/// (they mean "no estimate").
+pub fn parse_pfm(bytes: &[u8]) -> Result<DisparityMap, String> {
+    // Three whitespace-separated header tokens after the magic, then one whitespace byte.
+    let mut pos = 0;
+    let mut token = || -> Result<String, String> {
+        while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        let start = pos;
+        while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        if start == pos || pos - start > 32 {
+            return Err("truncated or malformed header".into());
+        }
+        Ok(String::from_utf8_lossy(&bytes[start..pos]).into_owned())
+    };
+    let magic = token()?;
+    if magic == "PF" {
+        return Err("colour PFM (PF); disparity must be greyscale (Pf)".into());
+    }
+    if magic != "Pf" {
+        return Err(format!("magic is `{magic}`, expected `Pf`"));
+    }
+    let w: u32 = token()?
+        .parse()
+        .map_err(|_| "width is not a number".to_string())?;
+    let h: u32 = token()?
+        .parse()
+        .map_err(|_| "height is not a number".to_string())?;
+    let scale: f32 = token()?
+        .parse()
+        .map_err(|_| "scale is not a number".to_string())?;
+    if w == 0 || h == 0 || scale == 0.0 || !scale.is_finite() {
+        return Err(format!("bad header: {w}x{h}, scale {scale}"));
+    }
+    let data_start = pos + 1;
+    let n = w as usize * h as usize;
+    let need = n.checked_mul(4).ok_or("size overflows")?;
+    let Some(body) = bytes.get(data_start..).filter(|b| b.len() >= need) else {
+        return Err(format!(
+            "{} bytes of data, a {w}x{h} map needs {need}",
+            bytes.len().saturating_sub(data_start)
+        ));
+    };
+    let little = scale < 0.0;
+    let (wu, hu) = (w as usize, h as usize);
+    let mut data = vec![0.0f32; n];
+    for (i, c) in body[..need].chunks_exact(4).enumerate() {
+        let b = [c[0], c[1], c[2], c[3]];
+        let v = if little {
+            f32::from_le_bytes(b)
+        } else {
+            f32::from_be_bytes(b)
+        };
+        // File row r counts from the bottom.
+        let (r, x) = (i / wu, i % wu);
+        data[(hu - 1 - r) * wu + x] = v;
+    }
+    DisparityMap::new(FrameSize::new(w, h), data).map_err(|e| e.to_string())
+}
+
+/// Reads a greyscale PFM file (see [`parse_pfm`]).
+pub fn read_pfm(path: &std::path::Path) -> Result<DisparityMap, PfmError> {
+    let bytes = std::fs::read(path).map_err(|source| PfmError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_pfm(&bytes).map_err(|reason| PfmError::Format {
+        path: path.to_path_buf(),
+        reason,
+    })
+}
+
+/// PFM bytes of a map: `Pf`, little-endian (scale -1), rows bottom-to-top; "no estimate" is
+/// written as `inf`, as in `../shared/stereo`.
+pub fn pfm_bytes(map: &DisparityMap) -> Vec<u8> {
+    let (w, h) = (map.size.width as usize, map.size.height as usize);
+    let mut out = format!("Pf\n{w} {h}\n-1\n").into_bytes();
+    out.reserve(w * h * 4);
+    for r in (0..h).rev() {
+        for &v in &map.data[r * w..(r + 1) * w] {
+            let v = if is_valid(v) { v } else { f32::INFINITY };
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+/// Writes a PFM file atomically.
+pub fn write_pfm(path: &std::path::Path, map: &DisparityMap) -> std::io::Result<()> {
+    crate::atomic::write_atomic(path, &pfm_bytes(map))
+}
+
 /// How disparity becomes the 0–255 map.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -261,6 +372,69 @@ mod tests {
         // And the map is not trivially flat: pole bright, background dark.
         assert_eq!(a.get_pixel(22, 10).0[0], 255);
         assert!(a.get_pixel(40, 10).0[0] < 30);
+    }
+
+    #[test]
+    fn pfm_by_hand_and_round_trip() {
+        // A 2x2 little-endian PFM: file rows bottom-to-top, so the first file row (1, 2) is
+        // the bottom image row.
+        let mut bytes = b"Pf\n2 2\n-1.0\n".to_vec();
+        for v in [1.0f32, 2.0, 3.0, f32::INFINITY] {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        let m = parse_pfm(&bytes).unwrap();
+        assert_eq!(m.size, FrameSize::new(2, 2));
+        assert_eq!(m.get(0, 0), 3.0);
+        assert!(m.get(1, 0).is_infinite());
+        assert_eq!((m.get(0, 1), m.get(1, 1)), (1.0, 2.0));
+        // Big-endian (positive scale) reads the same numbers.
+        let mut be = b"Pf 2 2 1\n".to_vec();
+        for v in [1.0f32, 2.0, 3.0, 4.0] {
+            be.extend_from_slice(&v.to_be_bytes());
+        }
+        assert_eq!(parse_pfm(&be).unwrap().data, vec![3.0, 4.0, 1.0, 2.0]);
+        // Our writer's bytes parse back to the same map; NaN becomes inf.
+        let mut src = m.clone();
+        src.data[1] = f32::NAN;
+        let back = parse_pfm(&pfm_bytes(&src)).unwrap();
+        assert_eq!(back.data[0], 3.0);
+        assert!(back.data[1].is_infinite());
+        assert_eq!(&back.data[2..], &[1.0, 2.0]);
+        // Bad files: truncated data, colour, garbage.
+        assert!(
+            parse_pfm(&bytes[..bytes.len() - 1])
+                .unwrap_err()
+                .contains("needs 16")
+        );
+        assert!(
+            parse_pfm(b"PF\n1 1\n-1\n0000")
+                .unwrap_err()
+                .contains("colour")
+        );
+        assert!(parse_pfm(b"P6\n1 1\n255\n").is_err());
+        assert!(parse_pfm(b"").is_err());
+        assert!(parse_pfm(b"Pf\n0 5\n-1\n").is_err());
+    }
+
+    #[test]
+    fn reads_the_shared_ground_truth() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/stereo/cones/gt_disp.pfm");
+        let Ok(m) = read_pfm(&path) else {
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "CI must have {}",
+                path.display()
+            );
+            eprintln!("skipped: {} not found", path.display());
+            return;
+        };
+        // meta.json: 450x375, disparities 5.5..55 where known.
+        assert_eq!(m.size, FrameSize::new(450, 375));
+        let known: Vec<f32> = m.data.iter().copied().filter(|v| v.is_finite()).collect();
+        let max = known.iter().copied().fold(0.0, f32::max);
+        let min = known.iter().copied().fold(f32::MAX, f32::min);
+        assert_eq!((min, max), (5.5, 55.0));
     }
 
     #[test]
