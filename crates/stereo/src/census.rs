@@ -1,0 +1,102 @@
+//! Census transform and the Hamming matching cost (Zabih & Woodfill 1994), robust to the gain
+//! and exposure differences between two frames taken at different moments.
+
+use image::GrayImage;
+use multiversion::multiversion;
+use rayon::prelude::*;
+
+/// Census window: 9 wide, 7 high, 62 comparisons (the centre and one neighbour left out to fit
+/// 62 bits; costs are 0..=62).
+pub const WINDOW_W: i32 = 9;
+pub const WINDOW_H: i32 = 7;
+/// Largest census cost.
+pub const MAX_COST: u8 = 62;
+
+/// Census descriptor per pixel: bit k is set when neighbour k is darker than the centre. Pixels
+/// outside the image are replaced by the nearest edge pixel.
+pub fn census(img: &GrayImage) -> Vec<u64> {
+    let (w, h) = (img.width() as i32, img.height() as i32);
+    let px = img.as_raw();
+    let at = |x: i32, y: i32| px[(y.clamp(0, h - 1) * w + x.clamp(0, w - 1)) as usize];
+    let (rx, ry) = (WINDOW_W / 2, WINDOW_H / 2);
+    let mut out = vec![0u64; (w * h) as usize];
+    out.par_chunks_mut(w as usize)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let y = y as i32;
+            for (x, c) in row.iter_mut().enumerate() {
+                let x = x as i32;
+                let centre = at(x, y);
+                let mut bits = 0u64;
+                let mut k = 0;
+                for dy in -ry..=ry {
+                    for dx in -rx..=rx {
+                        // Skip the centre and its right neighbour: 63 - 1 = 62 bits.
+                        if dy == 0 && (dx == 0 || dx == 1) {
+                            continue;
+                        }
+                        bits |= ((at(x + dx, y + dy) < centre) as u64) << k;
+                        k += 1;
+                    }
+                }
+                *c = bits;
+            }
+        });
+    out
+}
+
+/// One row of the cost volume: `out[x * d_count + d] = popcount(left[x] ^ right[x - d])`,
+/// `MAX_COST` where `x - d` falls outside the image.
+#[multiversion(targets("x86_64+avx2+popcnt", "x86_64+sse4.2+popcnt", "aarch64+neon"))]
+pub fn cost_row(left: &[u64], right: &[u64], d_count: usize, out: &mut [u8]) {
+    let w = left.len();
+    for x in 0..w {
+        let cell = &mut out[x * d_count..(x + 1) * d_count];
+        let l = left[x];
+        let valid = d_count.min(x + 1);
+        for (d, c) in cell[..valid].iter_mut().enumerate() {
+            *c = (l ^ right[x - d]).count_ones() as u8;
+        }
+        cell[valid..].fill(MAX_COST);
+    }
+}
+
+/// The whole cost volume, `[y][x][d]`, rows in parallel.
+pub fn cost_volume(left: &[u64], right: &[u64], w: usize, d_count: usize) -> Vec<u8> {
+    let mut out = vec![0u8; left.len() * d_count];
+    out.par_chunks_mut(w * d_count)
+        .zip(left.par_chunks(w).zip(right.par_chunks(w)))
+        .for_each(|(o, (l, r))| cost_row(l, r, d_count, o));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn census_bits_by_hand() {
+        // A 9x7 image whose centre (4, 3) is 100 and whose pixels are brighter (200) except
+        // the top-left corner (0, 0), which is 0: only bit 0 (dx = -4, dy = -3) is set.
+        let mut img = GrayImage::from_pixel(9, 7, image::Luma([200]));
+        img.put_pixel(4, 3, image::Luma([100]));
+        img.put_pixel(0, 0, image::Luma([0]));
+        let c = census(&img);
+        assert_eq!(c[3 * 9 + 4], 1);
+        // The same pattern darker everywhere (gain change) keeps the descriptor.
+        let dark = GrayImage::from_fn(9, 7, |x, y| image::Luma([img.get_pixel(x, y).0[0] / 2]));
+        assert_eq!(census(&dark)[3 * 9 + 4], 1);
+    }
+
+    #[test]
+    fn cost_is_hamming_distance() {
+        let left = [0b1011u64, 0b1111, 0];
+        let right = [0b0001u64, 0b1011, 0b1111];
+        let mut out = [0u8; 6];
+        cost_row(&left, &right, 2, &mut out);
+        // x = 0: d = 0 -> |1011 ^ 0001| = 2; d = 1 is outside -> 62.
+        // x = 1: d = 0 -> 1111 ^ 1011 = 1; d = 1 -> 1111 ^ 0001 = 3.
+        // x = 2: d = 0 -> 0 ^ 1111 = 4; d = 1 -> 0 ^ 1011 = 3.
+        assert_eq!(out, [2, 62, 1, 3, 4, 3]);
+    }
+}

@@ -1,0 +1,204 @@
+//! deepfly-stereo: a translation pair → dense disparity (paper §3.1).
+//!
+//! Census 9x7 matching cost, semi-global aggregation over 8 paths (Hirschmüller 2008),
+//! winner-take-all with sub-pixel refinement and a uniqueness test, left-right consistency,
+//! speckle removal, and filling of every rejected pixel so the map is dense — the network needs
+//! a value at every pixel.
+
+pub mod census;
+pub mod eval;
+pub mod post;
+pub mod sgm;
+
+use deepfly_core::FrameSize;
+use deepfly_core::disparity::{DisparityMap, NormaliseConfig, normalise};
+use image::GrayImage;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Dense matching settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SgmConfig {
+    /// Disparities searched: 0 .. max_disparity − 1 pixels (64 for 640x368, paper setting).
+    pub max_disparity: usize,
+    /// Penalty for a ±1 px disparity change between neighbours (census cost units, 0–62).
+    pub p1: u16,
+    /// Penalty for a larger jump.
+    pub p2: u16,
+    /// Reject a match unless the best cost beats the best non-neighbouring disparity by this
+    /// fraction.
+    pub uniqueness: f32,
+    /// Left-right check tolerance, pixels.
+    pub lr_tolerance: f32,
+    /// Connected regions smaller than this (pixels) are removed as speckles; 0 = off.
+    pub speckle_size: usize,
+    /// Neighbours within this many pixels of disparity belong to one region.
+    pub speckle_diff: f32,
+    /// Apply a 3x3 median after filling.
+    pub median: bool,
+}
+
+impl Default for SgmConfig {
+    fn default() -> Self {
+        Self {
+            max_disparity: 64,
+            p1: 10,
+            p2: 120,
+            uniqueness: 0.05,
+            lr_tolerance: 1.0,
+            speckle_size: 100,
+            speckle_diff: 1.0,
+            median: true,
+        }
+    }
+}
+
+/// Why a pair cannot be matched.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StereoError {
+    #[error("left image is {left}, right image is {right}: a pair must have one size")]
+    SizeMismatch { left: FrameSize, right: FrameSize },
+    #[error("image is {size}; matching needs at least {min}x{min} pixels")]
+    TooSmall { size: FrameSize, min: u32 },
+    #[error(
+        "{which} image has no texture (intensity spread {spread:.2} grey levels): nothing to match"
+    )]
+    NoTexture { which: &'static str, spread: f32 },
+    #[error("bad stereo setting: {0}")]
+    Config(String),
+}
+
+/// Time per stage, milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Timings {
+    pub census_ms: f64,
+    pub cost_ms: f64,
+    pub aggregate_ms: f64,
+    pub wta_ms: f64,
+    pub post_ms: f64,
+    pub total_ms: f64,
+}
+
+/// What dense matching returns.
+#[derive(Debug, Clone)]
+pub struct StereoOutput {
+    /// Dense disparity of the left view, pixels (every pixel has a value).
+    pub disparity: DisparityMap,
+    /// Per pixel: 0 where the value was filled in, else the match's uniqueness margin in (0, 1].
+    pub confidence: Vec<f32>,
+    /// Fraction of pixels matched (not filled), before filling.
+    pub matched_fraction: f32,
+    pub timings: Timings,
+}
+
+impl StereoOutput {
+    /// The 0–255 map the network sees (deepfly-core's normalisation).
+    pub fn grey(&self, cfg: &NormaliseConfig) -> GrayImage {
+        normalise(&self.disparity, cfg)
+    }
+}
+
+/// Smallest image side accepted.
+pub const MIN_SIDE: u32 = 16;
+
+fn spread(img: &GrayImage) -> f32 {
+    let px = img.as_raw();
+    let n = px.len() as f64;
+    let mean = px.iter().map(|&v| v as f64).sum::<f64>() / n;
+    (px.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt() as f32
+}
+
+/// Checks a pair before matching.
+pub fn check_pair(left: &GrayImage, right: &GrayImage) -> Result<(), StereoError> {
+    let (l, r) = (
+        FrameSize::new(left.width(), left.height()),
+        FrameSize::new(right.width(), right.height()),
+    );
+    if l != r {
+        return Err(StereoError::SizeMismatch { left: l, right: r });
+    }
+    if l.width < MIN_SIDE || l.height < MIN_SIDE {
+        return Err(StereoError::TooSmall {
+            size: l,
+            min: MIN_SIDE,
+        });
+    }
+    for (which, img) in [("left", left), ("right", right)] {
+        let s = spread(img);
+        if s < 1.0 {
+            return Err(StereoError::NoTexture { which, spread: s });
+        }
+    }
+    Ok(())
+}
+
+/// Dense disparity of the left view of a rectified pair (the right camera is displaced to the
+/// right, so a point at column x in the left image is at x − d in the right one).
+pub fn match_rectified(
+    left: &GrayImage,
+    right: &GrayImage,
+    cfg: &SgmConfig,
+) -> Result<StereoOutput, StereoError> {
+    check_pair(left, right)?;
+    if cfg.max_disparity < 2 || cfg.max_disparity > 1024 {
+        return Err(StereoError::Config(format!(
+            "max_disparity must be in 2..=1024, got {}",
+            cfg.max_disparity
+        )));
+    }
+    if cfg.p1 == 0 || cfg.p2 < cfg.p1 || cfg.p2 > 4000 {
+        return Err(StereoError::Config(format!(
+            "need 0 < p1 <= p2 <= 4000, got p1 {} p2 {}",
+            cfg.p1, cfg.p2
+        )));
+    }
+    let (w, h) = (left.width() as usize, left.height() as usize);
+    let dc = cfg.max_disparity.min(w);
+    let t0 = Instant::now();
+    let (cl, cr) = rayon::join(|| census::census(left), || census::census(right));
+    let t1 = Instant::now();
+    let cost = census::cost_volume(&cl, &cr, w, dc);
+    let t2 = Instant::now();
+    let (f, b) = sgm::aggregate(
+        &cost,
+        sgm::Dims { w, h, d: dc },
+        sgm::Penalties {
+            p1: cfg.p1,
+            p2: cfg.p2,
+        },
+    );
+    drop(cost);
+    let t3 = Instant::now();
+    let wta = post::winner_take_all(&f, &b, w, h, dc, cfg.uniqueness);
+    drop((f, b));
+    let t4 = Instant::now();
+    let mut disp = wta.left;
+    let occluded = post::left_right_check(&mut disp, &wta.right, w, cfg.lr_tolerance);
+    post::remove_speckles(&mut disp, w, h, cfg.speckle_size, cfg.speckle_diff);
+    let matched = disp.iter().filter(|d| !d.is_nan()).count();
+    let confidence: Vec<f32> = disp
+        .iter()
+        .zip(&wta.margin)
+        .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
+        .collect();
+    post::fill(&mut disp, &occluded, w, h);
+    if cfg.median {
+        disp = post::median3(&disp, w, h);
+    }
+    let t5 = Instant::now();
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    Ok(StereoOutput {
+        disparity: DisparityMap::new(FrameSize::new(w as u32, h as u32), disp).expect("w*h values"),
+        confidence,
+        matched_fraction: matched as f32 / (w * h) as f32,
+        timings: Timings {
+            census_ms: ms(t0, t1),
+            cost_ms: ms(t1, t2),
+            aggregate_ms: ms(t2, t3),
+            wta_ms: ms(t3, t4),
+            post_ms: ms(t4, t5),
+            total_ms: ms(t0, t5),
+        },
+    })
+}
