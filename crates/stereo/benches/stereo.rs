@@ -1,9 +1,13 @@
 //! `make bench`: deepfly-stereo on every scene of ../shared/stereo, with OpenCV's StereoSGBM
-//! (SGBM_3WAY) run on the same scenes in the same run by bench/stereo_opencv.py, scored by the
-//! same code. Writes target/bench/stereo.json and target/bench/stereo.md.
+//! (SGBM_3WAY, bench/stereo_opencv.py) on the same scenes in the same run, both scored by the
+//! same code (deepfly_stereo::eval). Medians of BENCH_RUNS runs (default 5). Writes
+//! target/bench/stereo.json and target/bench/stereo.md.
 
+use deepfly_core::disparity::read_pfm;
 use deepfly_stereo::eval::{Scene, Scores, scenes_in, score};
-use deepfly_stereo::{SgmConfig, match_rectified};
+use deepfly_stereo::{SgmConfig, Timings, match_rectified};
+use serde::Serialize;
+use std::collections::HashMap;
 use std::path::Path;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -11,51 +15,151 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+#[derive(Serialize)]
+struct Row {
+    scene: String,
+    size: String,
+    disparities: usize,
+    deepfly: Scores,
+    deepfly_ms: f64,
+    deepfly_stages_ms: Timings,
+    opencv: Option<Scores>,
+    opencv_filled: Option<Scores>,
+    opencv_ms: Option<f64>,
+    opencv_1thread_ms: Option<f64>,
+}
+
 fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let shared = root.join("../shared/stereo");
+    let out_dir = root.join("target/bench");
+    let peer_dir = out_dir.join("opencv");
+    std::fs::create_dir_all(&peer_dir).unwrap();
     let runs: usize = std::env::var("BENCH_RUNS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(5);
+    let scenes: Vec<Scene> = scenes_in(&shared)
+        .iter()
+        .map(|d| Scene::load(d).unwrap())
+        .collect();
+    if scenes.is_empty() {
+        eprintln!("no scenes under {}: nothing to bench", shared.display());
+        return;
+    }
+    // The peer first, so both run on the same machine state.
+    let mut args = vec![
+        root.join("bench/stereo_opencv.py").display().to_string(),
+        peer_dir.display().to_string(),
+        runs.to_string(),
+    ];
+    args.extend(
+        scenes
+            .iter()
+            .map(|s| format!("{}:{}", shared.join(&s.name).display(), s.disparities())),
+    );
+    let peer: HashMap<String, serde_json::Value> =
+        match std::process::Command::new("python3").args(&args).output() {
+            Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout)
+                .lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .map(|v| (v["scene"].as_str().unwrap_or_default().to_string(), v))
+                .collect(),
+            Ok(o) => {
+                eprintln!("OpenCV peer failed: {}", String::from_utf8_lossy(&o.stderr));
+                HashMap::new()
+            }
+            Err(e) => {
+                eprintln!("OpenCV peer not run: {e}");
+                HashMap::new()
+            }
+        };
     let mut rows = Vec::new();
-    for dir in scenes_in(&shared) {
-        let scene = Scene::load(&dir).unwrap();
+    for scene in &scenes {
         let cfg = SgmConfig {
             max_disparity: scene.disparities(),
             ..SgmConfig::default()
         };
         let mut times = Vec::new();
-        let mut out = None;
+        let mut last = None;
         for _ in 0..runs {
             let o = match_rectified(&scene.left, &scene.right, &cfg).unwrap();
             times.push(o.timings.total_ms);
-            out = Some(o);
+            last = Some(o);
         }
-        let o = out.unwrap();
-        let s: Scores = score(&o.disparity.data, &scene.gt, &scene.mask);
-        println!(
-            "{:24} {:4}x{:<4} D={:3}  bad1 {:6.2}  bad2 {:6.2}  mae {:5.2}  dens {:5.1}  matched {:5.1}%  {:7.1} ms  {:?}",
-            scene.name,
-            scene.left.width(),
-            scene.left.height(),
-            cfg.max_disparity,
-            s.bad1,
-            s.bad2,
-            s.mae,
-            s.density,
-            100.0 * o.matched_fraction,
-            median(times.clone()),
-            o.timings
-        );
-        rows.push((scene.name.clone(), s, median(times)));
+        let o = last.unwrap();
+        let p = peer.get(&scene.name);
+        let peer_score = |suffix: &str| {
+            p.and_then(|_| read_pfm(&peer_dir.join(format!("{}{suffix}.pfm", scene.name))).ok())
+                .map(|m| score(&m.data, &scene.gt, &scene.mask))
+        };
+        rows.push(Row {
+            scene: scene.name.clone(),
+            size: format!("{}x{}", scene.left.width(), scene.left.height()),
+            disparities: cfg.max_disparity,
+            deepfly: score(&o.disparity.data, &scene.gt, &scene.mask),
+            deepfly_ms: median(times),
+            deepfly_stages_ms: o.timings,
+            opencv: peer_score(""),
+            opencv_filled: peer_score("_filled"),
+            opencv_ms: p.and_then(|v| v["ms"].as_f64()),
+            opencv_1thread_ms: p.and_then(|v| v["ms_1thread"].as_f64()),
+        });
     }
     let n = rows.len() as f64;
-    let avg = |f: &dyn Fn(&Scores) -> f64| rows.iter().map(|(_, s, _)| f(s)).sum::<f64>() / n;
-    println!(
-        "average bad1 {:.2} bad2 {:.2} mae {:.2}",
-        avg(&|s| s.bad1),
-        avg(&|s| s.bad2),
-        avg(&|s| s.mae)
+    let avg = |f: &dyn Fn(&Row) -> Option<f64>| -> Option<f64> {
+        let v: Option<Vec<f64>> = rows.iter().map(f).collect();
+        v.map(|v| v.iter().sum::<f64>() / n)
+    };
+    let fmt = |v: Option<f64>| v.map_or("n/a".into(), |v| format!("{v:.2}"));
+    let mut md = String::from(
+        "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
+         OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
+         Times are medians; the ratio is deepfly / OpenCV (default threads).\n\n\
+         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | OpenCV bad-2 | filled bad-2 | density | deepfly ms | OpenCV ms | 1-thread ms | ratio |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
+    for r in &rows {
+        md.push_str(&format!(
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {} | {} | {} | {:.1} | {} | {} | {} |\n",
+            r.scene,
+            r.size,
+            r.disparities,
+            r.deepfly.bad1,
+            r.deepfly.bad2,
+            r.deepfly.mae,
+            r.deepfly.density,
+            fmt(r.opencv.map(|s| s.bad2)),
+            fmt(r.opencv_filled.map(|s| s.bad2)),
+            fmt(r.opencv.map(|s| s.density)),
+            r.deepfly_ms,
+            fmt(r.opencv_ms),
+            fmt(r.opencv_1thread_ms),
+            fmt(r.opencv_ms.map(|o| r.deepfly_ms / o)),
+        ));
+    }
+    md.push_str(&format!(
+        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | | | | |\n\n",
+        fmt(avg(&|r| Some(r.deepfly.bad1))),
+        fmt(avg(&|r| Some(r.deepfly.bad2))),
+        fmt(avg(&|r| Some(r.deepfly.mae))),
+        fmt(avg(&|r| Some(r.deepfly.density))),
+        fmt(avg(&|r| r.opencv.map(|s| s.bad2))),
+        fmt(avg(&|r| r.opencv_filled.map(|s| s.bad2))),
+        fmt(avg(&|r| r.opencv.map(|s| s.density))),
+    ));
+    if let Some(r) = rows.iter().find(|r| r.scene == "motorcycle_640x368") {
+        let t = r.deepfly_stages_ms;
+        md.push_str(&format!(
+            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (census {:.1}, cost {:.1}, aggregation {:.1}, WTA {:.1}, post {:.1}); OpenCV {} ms, {} ms on one thread.\n",
+            r.deepfly_ms, t.census_ms, t.cost_ms, t.aggregate_ms, t.wta_ms, t.post_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms)
+        ));
+    }
+    std::fs::write(
+        out_dir.join("stereo.json"),
+        serde_json::to_string_pretty(&rows).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(out_dir.join("stereo.md"), &md).unwrap();
+    print!("{md}");
 }

@@ -15,34 +15,43 @@ pub const MAX_COST: u8 = 62;
 /// Census descriptor per pixel: bit k is set when neighbour k is darker than the centre. Pixels
 /// outside the image are replaced by the nearest edge pixel.
 pub fn census(img: &GrayImage) -> Vec<u64> {
-    let (w, h) = (img.width() as i32, img.height() as i32);
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let (rx, ry) = ((WINDOW_W / 2) as usize, (WINDOW_H / 2) as usize);
+    // Edge-replicated copy, so every window is a plain slice.
+    let pw = w + 2 * rx;
     let px = img.as_raw();
-    let at = |x: i32, y: i32| px[(y.clamp(0, h - 1) * w + x.clamp(0, w - 1)) as usize];
-    let (rx, ry) = (WINDOW_W / 2, WINDOW_H / 2);
-    let mut out = vec![0u64; (w * h) as usize];
-    out.par_chunks_mut(w as usize)
+    let mut pad = vec![0u8; pw * (h + 2 * ry)];
+    for (py, prow) in pad.chunks_mut(pw).enumerate() {
+        let src = &px[py.saturating_sub(ry).min(h - 1) * w..][..w];
+        prow[..rx].fill(src[0]);
+        prow[rx..rx + w].copy_from_slice(src);
+        prow[rx + w..].fill(src[w - 1]);
+    }
+    let mut out = vec![0u64; w * h];
+    out.par_chunks_mut(w)
         .enumerate()
-        .for_each(|(y, row)| {
-            let y = y as i32;
-            for (x, c) in row.iter_mut().enumerate() {
-                let x = x as i32;
-                let centre = at(x, y);
-                let mut bits = 0u64;
-                let mut k = 0;
-                for dy in -ry..=ry {
-                    for dx in -rx..=rx {
-                        // Skip the centre and its right neighbour: 63 - 1 = 62 bits.
-                        if dy == 0 && (dx == 0 || dx == 1) {
-                            continue;
-                        }
-                        bits |= ((at(x + dx, y + dy) < centre) as u64) << k;
-                        k += 1;
-                    }
-                }
-                *c = bits;
-            }
-        });
+        .for_each(|(y, row)| census_row(&pad, pw, y, rx, ry, row));
     out
+}
+
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [u64]) {
+    let w = row.len();
+    let centre = &pad[(y + ry) * pw + rx..][..w];
+    let mut k = 0;
+    for dy in 0..2 * ry + 1 {
+        for dx in 0..2 * rx + 1 {
+            // Skip the centre and its right neighbour: 63 - 1 = 62 bits.
+            if dy == ry && (dx == rx || dx == rx + 1) {
+                continue;
+            }
+            let nb = &pad[(y + dy) * pw + dx..][..w];
+            for x in 0..w {
+                row[x] |= ((nb[x] < centre[x]) as u64) << k;
+            }
+            k += 1;
+        }
+    }
 }
 
 /// One row of the cost volume: `out[x * d_count + d] = popcount(left[x] ^ right[x - d])`,

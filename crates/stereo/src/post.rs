@@ -1,6 +1,7 @@
 //! From aggregated costs to a dense map: winner-take-all with sub-pixel refinement and a
 //! uniqueness test, left-right consistency, speckle removal, hole filling and a median.
 
+use multiversion::multiversion;
 use rayon::prelude::*;
 
 /// Marks a pixel without an estimate.
@@ -33,60 +34,78 @@ pub fn winner_take_all(
         .zip(margin.par_chunks_mut(w))
         .enumerate()
         .for_each(|(y, ((lrow, rrow), mrow))| {
-            let row = y * w * dc;
-            let mut best_r = vec![u32::MAX; w];
-            let mut s = vec![0u32; dc];
-            for x in 0..w {
-                let fo = &f[row + x * dc..row + (x + 1) * dc];
-                let bo = &b[row + x * dc..row + (x + 1) * dc];
-                for d in 0..dc {
-                    s[d] = fo[d] as u32 + bo[d] as u32;
-                }
-                // Only disparities that keep x - d inside the image.
-                let valid = dc.min(x + 1);
-                let (mut best, mut bd) = (u32::MAX, 0usize);
-                for (d, &v) in s[..valid].iter().enumerate() {
-                    if v < best {
-                        best = v;
-                        bd = d;
-                    }
-                }
-                // Right view: pixel xr = x - d sees cost s(x, d); keep the best d per xr.
-                for (d, &v) in s[..valid].iter().enumerate() {
-                    let xr = x - d;
-                    if v < best_r[xr] {
-                        best_r[xr] = v;
-                        rrow[xr] = d as f32;
-                    }
-                }
-                let second = s[..valid]
-                    .iter()
-                    .enumerate()
-                    .filter(|(d, _)| d.abs_diff(bd) > 1)
-                    .map(|(_, &v)| v)
-                    .min()
-                    .unwrap_or(u32::MAX);
-                let m = (second.saturating_sub(best)) as f32 / best.max(1) as f32;
-                mrow[x] = m;
-                if m < uniqueness {
-                    continue;
-                }
-                // Parabola through (d-1, d, d+1).
-                let mut dsub = bd as f32;
-                if bd > 0 && bd + 1 < valid {
-                    let (a, c0, c) = (s[bd - 1] as f32, s[bd] as f32, s[bd + 1] as f32);
-                    let den = a - 2.0 * c0 + c;
-                    if den > 0.0 {
-                        dsub += ((a - c) / (2.0 * den)).clamp(-0.5, 0.5);
-                    }
-                }
-                lrow[x] = dsub;
-            }
+            let row = &f[y * w * dc..(y + 1) * w * dc];
+            let brow = &b[y * w * dc..(y + 1) * w * dc];
+            wta_row(row, brow, dc, uniqueness, (lrow, rrow, mrow));
         });
     Wta {
         left,
         right,
         margin,
+    }
+}
+
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn wta_row(
+    f: &[u16],
+    b: &[u16],
+    dc: usize,
+    uniqueness: f32,
+    out: (&mut [f32], &mut [f32], &mut [f32]),
+) {
+    let (lrow, rrow, mrow) = out;
+    let w = lrow.len();
+    let mut best_r = vec![u16::MAX; w];
+    let mut s = vec![0u16; dc];
+    for x in 0..w {
+        let (fo, bo) = (&f[x * dc..(x + 1) * dc], &b[x * dc..(x + 1) * dc]);
+        // A path cost is at most 62 + P2, so 8 paths stay below 8 * 4062 for P2 <= 4000.
+        for d in 0..dc {
+            s[d] = fo[d].saturating_add(bo[d]);
+        }
+        // Only disparities that keep x - d inside the image.
+        let valid = dc.min(x + 1);
+        let sv = &s[..valid];
+        let (mut best, mut bd) = (u16::MAX, 0usize);
+        for (d, &v) in sv.iter().enumerate() {
+            if v < best {
+                best = v;
+                bd = d;
+            }
+        }
+        // Right view: pixel xr = x - d sees cost s(x, d); keep the best d per xr.
+        for (d, &v) in sv.iter().enumerate() {
+            let xr = x - d;
+            if v < best_r[xr] {
+                best_r[xr] = v;
+                rrow[xr] = d as f32;
+            }
+        }
+        let lo = sv[..bd.saturating_sub(1)]
+            .iter()
+            .copied()
+            .min()
+            .unwrap_or(u16::MAX);
+        let hi = sv
+            .get(bd + 2..)
+            .and_then(|r| r.iter().copied().min())
+            .unwrap_or(u16::MAX);
+        let second = lo.min(hi);
+        let m = second.saturating_sub(best) as f32 / best.max(1) as f32;
+        mrow[x] = m;
+        if m < uniqueness {
+            continue;
+        }
+        // Parabola through (d-1, d, d+1).
+        let mut dsub = bd as f32;
+        if bd > 0 && bd + 1 < valid {
+            let (a, c0, c) = (sv[bd - 1] as f32, sv[bd] as f32, sv[bd + 1] as f32);
+            let den = a - 2.0 * c0 + c;
+            if den > 0.0 {
+                dsub += ((a - c) / (2.0 * den)).clamp(-0.5, 0.5);
+            }
+        }
+        lrow[x] = dsub;
     }
 }
 
