@@ -96,13 +96,14 @@ fn wta_row(
         if m < uniqueness {
             continue;
         }
-        // Parabola through (d-1, d, d+1).
+        // Equiangular (V) fit through (d-1, d, d+1): census costs grow about linearly away
+        // from the minimum, where a parabola pulls estimates towards whole pixels.
         let mut dsub = bd as f32;
         if bd > 0 && bd + 1 < valid {
             let (a, c0, c) = (sv[bd - 1] as f32, sv[bd] as f32, sv[bd + 1] as f32);
-            let den = a - 2.0 * c0 + c;
+            let den = 2.0 * (a.max(c) - c0);
             if den > 0.0 {
-                dsub += ((a - c) / (2.0 * den)).clamp(-0.5, 0.5);
+                dsub += ((a - c) / den).clamp(-0.5, 0.5);
             }
         }
         lrow[x] = dsub;

@@ -1,0 +1,236 @@
+//! Synthetic pairs with known disparity (expected values are the construction's own
+//! disparities), a real scene as a regression guard, and bad inputs.
+
+use deepfly_stereo::eval::{Scene, load_grey, score};
+use deepfly_stereo::{SgmConfig, StereoError, match_rectified};
+use image::GrayImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+
+/// A random texture: white noise on a grid of `cell` pixels, bilinearly interpolated, so it
+/// can be sampled at sub-pixel positions.
+struct Texture {
+    w: usize,
+    h: usize,
+    v: Vec<f32>,
+}
+
+impl Texture {
+    fn new(seed: u64, w: usize, h: usize) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        Texture {
+            w,
+            h,
+            v: (0..w * h).map(|_| rng.random_range(0.0..255.0)).collect(),
+        }
+    }
+
+    fn at(&self, x: f32, y: f32) -> f32 {
+        let x = x.clamp(0.0, (self.w - 2) as f32);
+        let y = y.clamp(0.0, (self.h - 2) as f32);
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        let g = |xx: usize, yy: usize| self.v[yy * self.w + xx];
+        (g(x0, y0) * (1.0 - fx) + g(x0 + 1, y0) * fx) * (1.0 - fy)
+            + (g(x0, y0 + 1) * (1.0 - fx) + g(x0 + 1, y0 + 1) * fx) * fy
+    }
+}
+
+const W: u32 = 320;
+const H: u32 = 200;
+
+fn image(f: impl Fn(f32, f32) -> f32) -> GrayImage {
+    // Sample at pixel centres; the texture is 2.5x coarser than pixels so it is smooth.
+    GrayImage::from_fn(W, H, |x, y| {
+        image::Luma([f(x as f32 / 2.5, y as f32 / 2.5).round().clamp(0.0, 255.0) as u8])
+    })
+}
+
+fn cfg() -> SgmConfig {
+    SgmConfig {
+        max_disparity: 32,
+        ..SgmConfig::default()
+    }
+}
+
+/// Errors |d - truth| over pixels where `keep` holds, sorted.
+fn errors(d: &[f32], truth: impl Fn(u32, u32) -> f32, keep: impl Fn(u32, u32) -> bool) -> Vec<f32> {
+    let mut e = Vec::new();
+    for y in 0..H {
+        for x in 0..W {
+            if keep(x, y) {
+                e.push((d[(y * W + x) as usize] - truth(x, y)).abs());
+            }
+        }
+    }
+    e.sort_by(f32::total_cmp);
+    e
+}
+
+fn pct(e: &[f32], p: f32) -> f32 {
+    e[((e.len() - 1) as f32 * p) as usize]
+}
+
+#[test]
+fn constant_shift_to_sub_pixel() {
+    let t = Texture::new(1, 200, 100);
+    let d = 7.3f32;
+    // Right image: the left one moved left by d pixels (x_right = x_left - d).
+    let left = image(|x, y| t.at(x, y));
+    let right = image(|x, y| t.at(x + d / 2.5, y));
+    let out = match_rectified(&left, &right, &cfg()).unwrap();
+    assert_eq!(out.disparity.data.len(), (W * H) as usize);
+    assert!(out.disparity.data.iter().all(|v| v.is_finite()), "dense");
+    // Away from the left border, where x - d leaves the right image.
+    let e = errors(
+        &out.disparity.data,
+        |_, _| d,
+        |x, y| x >= 40 && x < W - 8 && y >= 8 && y < H - 8,
+    );
+    assert!(pct(&e, 0.5) < 0.2, "median error {}", pct(&e, 0.5));
+    assert!(
+        pct(&e, 0.95) < 0.5,
+        "95th percentile error {}",
+        pct(&e, 0.95)
+    );
+}
+
+#[test]
+fn slanted_plane() {
+    let t = Texture::new(2, 200, 100);
+    // d(x_left) = 4 + 0.03 x_left: 4 px at the left edge to 13.6 px at the right.
+    let (a, b) = (4.0f32, 0.03f32);
+    let left = image(|x, y| t.at(x, y));
+    // x_right = x_left (1 - b) - a  =>  x_left = (x_right + a) / (1 - b), in pixels.
+    let right = image(|x, y| t.at(((x * 2.5 + a) / (1.0 - b)) / 2.5, y));
+    let out = match_rectified(&left, &right, &cfg()).unwrap();
+    let e = errors(
+        &out.disparity.data,
+        |x, _| a + b * (x as f32 + 0.5),
+        |x, y| x >= 40 && x < W - 8 && y >= 8 && y < H - 8,
+    );
+    assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
+    assert!(
+        pct(&e, 0.95) < 0.75,
+        "95th percentile error {}",
+        pct(&e, 0.95)
+    );
+}
+
+#[test]
+fn two_layers_with_occlusion() {
+    let bg = Texture::new(3, 200, 100);
+    let fg = Texture::new(4, 200, 100);
+    let (dbg, dfg) = (4.0f32, 14.0f32);
+    // Foreground square in left-image pixels.
+    let inside = |x: f32, y: f32| (120.0..220.0).contains(&x) && (50.0..150.0).contains(&y);
+    let left = image(|x, y| {
+        if inside(x * 2.5, y * 2.5) {
+            fg.at(x, y)
+        } else {
+            bg.at(x, y)
+        }
+    });
+    // In the right view the foreground covers x_left - dfg; it hides background there.
+    let right = image(|x, y| {
+        let xl_fg = x * 2.5 + dfg;
+        if inside(xl_fg, y * 2.5) {
+            fg.at(xl_fg / 2.5, y)
+        } else {
+            bg.at((x * 2.5 + dbg) / 2.5, y)
+        }
+    });
+    let out = match_rectified(&left, &right, &cfg()).unwrap();
+    let truth = |x: u32, y: u32| {
+        if inside(x as f32 + 0.5, y as f32 + 0.5) {
+            dfg
+        } else {
+            dbg
+        }
+    };
+    // Away from the square's edges (4 px) and the occluded strip left of it (dfg - dbg = 10 px).
+    let near_edge = |x: u32, y: u32| {
+        let (x, y) = (x as f32, y as f32);
+        (106.0..224.0).contains(&x) && (46.0..154.0).contains(&y) && !inside(x, y)
+            || inside(x, y) && !inside(x - 4.0, y - 4.0)
+            || inside(x, y) && !inside(x + 4.0, y + 4.0)
+    };
+    let e = errors(&out.disparity.data, truth, |x, y| {
+        x >= 40 && x < W - 8 && y >= 8 && y < H - 8 && !near_edge(x, y)
+    });
+    assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
+    assert!(
+        pct(&e, 0.97) < 1.0,
+        "97th percentile error {}",
+        pct(&e, 0.97)
+    );
+    // The occluded strip is filled from the background, not the foreground.
+    let strip: Vec<f32> = (60..140)
+        .map(|y| out.disparity.data[(y * W + 112) as usize])
+        .collect();
+    let bgish = strip.iter().filter(|&&v| (v - dbg).abs() < 2.0).count();
+    assert!(
+        bgish as f32 > 0.8 * strip.len() as f32,
+        "occlusion filled with {strip:?}"
+    );
+}
+
+/// A real scene, as a regression guard (not the benchmark): bad-2 stays under 5 %.
+#[test]
+fn real_scene_regression_guard() {
+    let dir =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/stereo/motorcycle_640x368");
+    if !dir.exists() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "CI must have {}",
+            dir.display()
+        );
+        eprintln!("skipped: {} not found", dir.display());
+        return;
+    }
+    let scene = Scene::load(&dir).unwrap();
+    let cfg = SgmConfig {
+        max_disparity: scene.disparities(),
+        ..SgmConfig::default()
+    };
+    let out = match_rectified(&scene.left, &scene.right, &cfg).unwrap();
+    let s = score(&out.disparity.data, &scene.gt, &scene.mask);
+    assert_eq!(s.density, 100.0);
+    assert!(s.bad2 < 5.0, "bad-2 {:.2} %", s.bad2);
+}
+
+#[test]
+fn bad_inputs_give_typed_errors() {
+    let t = Texture::new(5, 200, 100);
+    let img = image(|x, y| t.at(x, y));
+    let small = GrayImage::from_fn(100, 80, |x, y| *img.get_pixel(x, y));
+    assert!(matches!(
+        match_rectified(&img, &small, &cfg()),
+        Err(StereoError::SizeMismatch { .. })
+    ));
+    let blank = GrayImage::from_pixel(W, H, image::Luma([128]));
+    assert!(matches!(
+        match_rectified(&blank, &img, &cfg()),
+        Err(StereoError::NoTexture { which: "left", .. })
+    ));
+    let one = GrayImage::new(1, 1);
+    assert!(matches!(
+        match_rectified(&one, &one, &cfg()),
+        Err(StereoError::TooSmall { .. })
+    ));
+    let bad = SgmConfig {
+        max_disparity: 0,
+        ..cfg()
+    };
+    assert!(matches!(
+        match_rectified(&img, &img, &bad),
+        Err(StereoError::Config(_))
+    ));
+    let dir = tempfile::tempdir().unwrap();
+    let not_png = dir.path().join("x.png");
+    std::fs::write(&not_png, b"this is not an image").unwrap();
+    let e = load_grey(&not_png).unwrap_err().to_string();
+    assert!(e.contains("x.png"), "{e}");
+}
