@@ -102,6 +102,82 @@ impl Intrinsics {
     }
 }
 
+/// Why a camera calibration file cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraInfoError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: not a ROS camera_info YAML: {reason}", path.display())]
+    Format {
+        path: std::path::PathBuf,
+        reason: String,
+    },
+}
+
+#[derive(Deserialize)]
+struct CameraInfoYaml {
+    image_width: u32,
+    image_height: u32,
+    camera_matrix: MatrixYaml,
+}
+
+#[derive(Deserialize)]
+struct MatrixYaml {
+    rows: usize,
+    cols: usize,
+    data: Vec<f64>,
+}
+
+impl Intrinsics {
+    /// Parses a ROS camera_info YAML (as `../shared/camera/bebop1_640x368.yaml`): image size
+    /// and `camera_matrix` [fx 0 cx; 0 fy cy; 0 0 1]. Other keys are ignored.
+    pub fn from_camera_info_yaml(text: &str) -> Result<Intrinsics, String> {
+        let c: CameraInfoYaml = serde_yaml_ng::from_str(text).map_err(|e| e.to_string())?;
+        let m = &c.camera_matrix;
+        if m.rows != 3 || m.cols != 3 || m.data.len() != 9 {
+            return Err(format!(
+                "camera_matrix must be 3x3 with 9 values, got {}x{} with {}",
+                m.rows,
+                m.cols,
+                m.data.len()
+            ));
+        }
+        let k = &m.data;
+        let (fx, fy, cx, cy) = (k[0], k[4], k[2], k[5]);
+        if !(fx > 0.0 && fy > 0.0 && cx.is_finite() && cy.is_finite())
+            || c.image_width == 0
+            || c.image_height == 0
+        {
+            return Err(format!(
+                "unusable values: fx {fx}, fy {fy}, cx {cx}, cy {cy}, size {}x{}",
+                c.image_width, c.image_height
+            ));
+        }
+        Ok(Intrinsics {
+            fx,
+            fy,
+            cx,
+            cy,
+            size: FrameSize::new(c.image_width, c.image_height),
+        })
+    }
+
+    /// Reads a ROS camera_info YAML file.
+    pub fn load_camera_info(path: &std::path::Path) -> Result<Intrinsics, CameraInfoError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CameraInfoError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Intrinsics::from_camera_info_yaml(&text).map_err(|reason| CameraInfoError::Format {
+            path: path.to_path_buf(),
+            reason,
+        })
+    }
+}
+
 impl Default for Intrinsics {
     fn default() -> Self {
         Self::BEBOP1
@@ -192,6 +268,21 @@ mod tests {
         assert!((left - expect_left).abs() < 1e-9);
         assert!((right - expect_right).abs() < 1e-9);
         assert!((right - left - 77.8).abs() < 0.2);
+    }
+
+    #[test]
+    fn camera_info_yaml() {
+        let text = "image_width: 320\nimage_height: 240\ncamera_name: x\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [200.5, 0, 160, 0, 201, 120, 0, 0, 1]\ndistortion_model: plumb_bob\n";
+        let k = Intrinsics::from_camera_info_yaml(text).unwrap();
+        assert_eq!((k.fx, k.fy, k.cx, k.cy), (200.5, 201.0, 160.0, 120.0));
+        assert_eq!(k.size, FrameSize::new(320, 240));
+        assert!(Intrinsics::from_camera_info_yaml("image_width: 1\n").is_err());
+        let bad = text.replace("rows: 3", "rows: 2");
+        assert!(
+            Intrinsics::from_camera_info_yaml(&bad)
+                .unwrap_err()
+                .contains("3x3")
+        );
     }
 
     #[test]

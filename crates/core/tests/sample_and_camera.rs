@@ -39,7 +39,7 @@ fn sample_maps_are_normalised_raw_disparity() {
 #[test]
 fn default_intrinsics_match_the_calibration_file() {
     let path = repo().join("../shared/camera/bebop1_640x368.yaml");
-    let Ok(text) = std::fs::read_to_string(&path) else {
+    if !path.exists() {
         assert!(
             std::env::var("CI").as_deref() != Ok("true"),
             "CI must have {}",
@@ -50,13 +50,12 @@ fn default_intrinsics_match_the_calibration_file() {
             path.display()
         );
         return;
-    };
-    // camera_matrix: {rows, cols, data: [fx, 0, cx, 0, fy, cy, 0, 0, 1]}
-    let after = text.split("camera_matrix:").nth(1).unwrap();
-    let data = after.split("data:").nth(1).unwrap();
-    let list = data.split('[').nth(1).unwrap().split(']').next().unwrap();
-    let k: Vec<f64> = list.split(',').map(|v| v.trim().parse().unwrap()).collect();
-    let b = Intrinsics::BEBOP1;
-    assert_eq!((k[0], k[2], k[4], k[5]), (b.fx, b.cx, b.fy, b.cy));
-    assert!(text.contains("image_width: 640") && text.contains("image_height: 368"));
+    }
+    // Values copied by hand from the file's camera_matrix line.
+    let k = Intrinsics::load_camera_info(&path).unwrap();
+    assert_eq!(k, Intrinsics::BEBOP1);
+    assert_eq!(
+        (k.fx, k.cx, k.fy, k.cy),
+        (396.17782, 322.453185, 399.798333, 174.243174)
+    );
 }

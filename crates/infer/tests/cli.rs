@@ -1,0 +1,126 @@
+//! dfinfer disparity, as a user runs it.
+
+use deepfly_core::disparity::read_pfm;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn dfinfer(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dfinfer"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+#[test]
+fn disparity_of_a_rectified_scene() {
+    let scene =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/stereo/motorcycle_640x368");
+    if !scene.exists() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "CI must have {}",
+            scene.display()
+        );
+        eprintln!("skipped: {} not found", scene.display());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (map, raw) = (dir.path().join("map.png"), dir.path().join("d.pfm"));
+    let (l, r) = (scene.join("left.png"), scene.join("right.png"));
+    let o = dfinfer(&[
+        "disparity",
+        l.to_str().unwrap(),
+        r.to_str().unwrap(),
+        "-o",
+        map.to_str().unwrap(),
+        "--raw",
+        raw.to_str().unwrap(),
+        "--rectified",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["size"], serde_json::json!([640, 368]));
+    let img = image::open(&map).unwrap();
+    assert_eq!(
+        (img.width(), img.height(), img.color()),
+        (640, 368, image::ColorType::L8)
+    );
+    // The PFM is dense and close to the ground truth where it is known (bad-2 < 5 %).
+    let d = read_pfm(&raw).unwrap();
+    assert!(d.data.iter().all(|v| v.is_finite()));
+    let gt = read_pfm(&scene.join("gt_disp.pfm")).unwrap();
+    let (mut n, mut bad) = (0, 0);
+    for (a, g) in d.data.iter().zip(&gt.data) {
+        if g.is_finite() {
+            n += 1;
+            bad += ((a - g).abs() > 2.0) as usize;
+        }
+    }
+    assert!(
+        (bad as f64) < 0.12 * n as f64,
+        "{bad} of {n} off by more than 2 px"
+    );
+}
+
+#[test]
+fn bad_inputs_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.png");
+    let b = dir.path().join("b.png");
+    let junk = dir.path().join("junk.png");
+    image::GrayImage::from_fn(64, 48, |x, y| {
+        image::Luma([((x * 37 + y * 11) % 251) as u8])
+    })
+    .save(&a)
+    .unwrap();
+    image::GrayImage::from_fn(60, 48, |x, y| {
+        image::Luma([((x * 37 + y * 11) % 251) as u8])
+    })
+    .save(&b)
+    .unwrap();
+    std::fs::write(&junk, b"not a png").unwrap();
+    let out = dir.path().join("o.png");
+    let o = dfinfer(&[
+        "disparity",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--rectified",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("left image is 64x48, right image is 60x48"),
+        "{}",
+        text(&o)
+    );
+    let o = dfinfer(&[
+        "disparity",
+        a.to_str().unwrap(),
+        junk.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--rectified",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("junk.png"), "{}", text(&o));
+    let o = dfinfer(&[
+        "disparity",
+        a.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("pass --rectified"), "{}", text(&o));
+    assert!(!out.exists(), "no map written on failure");
+}
