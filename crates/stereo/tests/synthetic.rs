@@ -68,6 +68,11 @@ fn errors(d: &[f32], truth: impl Fn(u32, u32) -> f32, keep: impl Fn(u32, u32) ->
     e
 }
 
+/// Away from the left border (where x - d leaves the right image) and the other edges.
+fn interior(x: u32, y: u32) -> bool {
+    (40..W - 8).contains(&x) && (8..H - 8).contains(&y)
+}
+
 fn pct(e: &[f32], p: f32) -> f32 {
     e[((e.len() - 1) as f32 * p) as usize]
 }
@@ -83,11 +88,7 @@ fn constant_shift_to_sub_pixel() {
     assert_eq!(out.disparity.data.len(), (W * H) as usize);
     assert!(out.disparity.data.iter().all(|v| v.is_finite()), "dense");
     // Away from the left border, where x - d leaves the right image.
-    let e = errors(
-        &out.disparity.data,
-        |_, _| d,
-        |x, y| x >= 40 && x < W - 8 && y >= 8 && y < H - 8,
-    );
+    let e = errors(&out.disparity.data, |_, _| d, interior);
     assert!(pct(&e, 0.5) < 0.2, "median error {}", pct(&e, 0.5));
     assert!(
         pct(&e, 0.95) < 0.5,
@@ -108,7 +109,7 @@ fn slanted_plane() {
     let e = errors(
         &out.disparity.data,
         |x, _| a + b * (x as f32 + 0.5),
-        |x, y| x >= 40 && x < W - 8 && y >= 8 && y < H - 8,
+        interior,
     );
     assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
     assert!(
@@ -157,7 +158,7 @@ fn two_layers_with_occlusion() {
             || inside(x, y) && !inside(x + 4.0, y + 4.0)
     };
     let e = errors(&out.disparity.data, truth, |x, y| {
-        x >= 40 && x < W - 8 && y >= 8 && y < H - 8 && !near_edge(x, y)
+        interior(x, y) && !near_edge(x, y)
     });
     assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
     assert!(
