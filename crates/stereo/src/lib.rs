@@ -8,6 +8,7 @@
 pub mod census;
 pub mod eval;
 pub mod post;
+pub mod rectify;
 pub mod sgm;
 
 use deepfly_core::FrameSize;

@@ -1,0 +1,790 @@
+//! Rectification of a translation pair (paper §3.1): the drone slides sideways between two
+//! frames, but never exactly — the baseline drifts forward/back and up/down and the body
+//! rotates a little. The relative motion is estimated from the images themselves and both
+//! frames are warped so that epipolar lines become rows.
+//!
+//! 1. FAST-9 corners (imageproc), the strongest per grid cell so they cover the frame;
+//! 2. BRIEF-256 descriptors (imageproc) with fixed, seeded test pairs, matched by Hamming
+//!    distance within a window around the same row, with a ratio test and a cross-check;
+//! 3. the essential matrix by the normalised 8-point algorithm inside RANSAC (Sampson error in
+//!    pixels), re-fitted on the inliers; decomposed into rotation and translation direction,
+//!    the one of four that puts the points in front of both cameras;
+//! 4. rectifying rotations (Fusiello, Trucco & Verri 2000): new x axis along the baseline, y
+//!    perpendicular to it and the mean optical axis; each frame is warped by `K R_rect R_i K⁻¹`.
+//!
+//! The estimate (baseline direction, rotation, inliers, errors) is reported so that the caller
+//! can reject a failed manoeuvre — what the paper needed ORB-SLAM for. Pairs that cannot be
+//! rectified give a typed error, never a map.
+
+use deepfly_core::FrameSize;
+use deepfly_core::waypoint::Intrinsics;
+use image::GrayImage;
+use imageproc::binary_descriptors::BinaryDescriptor;
+use imageproc::binary_descriptors::brief::{BriefDescriptor, TestPair, brief};
+use imageproc::point::Point;
+use nalgebra::{Matrix3, SMatrix, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Rectification settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RectifyConfig {
+    /// FAST-9 threshold (grey levels).
+    pub fast_threshold: u8,
+    /// One corner (the strongest) per cell of this many pixels.
+    pub grid_cell: u32,
+    /// Largest Hamming distance (of 256 bits) for a match.
+    pub max_hamming: u32,
+    /// Best match must be closer than this fraction of the second best.
+    pub ratio: f32,
+    /// Search window for matches: rows, as a fraction of the height.
+    pub max_row_shift: f32,
+    /// Search window for matches: columns, as a fraction of the width.
+    pub max_col_shift: f32,
+    /// RANSAC iterations.
+    pub ransac_iterations: usize,
+    /// RANSAC inlier threshold: Sampson distance, pixels.
+    pub inlier_px: f64,
+    /// Fewest inliers accepted.
+    pub min_inliers: usize,
+    /// Smallest inlier fraction of the matches accepted.
+    pub min_inlier_ratio: f64,
+    /// Smallest median parallax (pixels, rotation removed): below it nothing moved.
+    pub min_parallax_px: f64,
+    /// Largest rotation between the frames, degrees.
+    pub max_rotation_deg: f64,
+    /// Largest forward/back or up/down component of the unit baseline (0.5 = 30°).
+    pub max_off_axis: f64,
+    /// Seed of RANSAC and of the BRIEF test pairs.
+    pub seed: u64,
+}
+
+impl Default for RectifyConfig {
+    fn default() -> Self {
+        Self {
+            fast_threshold: 20,
+            grid_cell: 10,
+            max_hamming: 70,
+            ratio: 0.85,
+            max_row_shift: 0.12,
+            max_col_shift: 0.4,
+            ransac_iterations: 1000,
+            inlier_px: 1.0,
+            min_inliers: 30,
+            min_inlier_ratio: 0.3,
+            min_parallax_px: 1.0,
+            max_rotation_deg: 8.0,
+            max_off_axis: 0.5,
+            seed: 0,
+        }
+    }
+}
+
+/// Why a pair cannot be rectified.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RectifyError {
+    #[error("first frame is {first}, second frame is {second}: a pair must have one size")]
+    SizeMismatch { first: FrameSize, second: FrameSize },
+    #[error("frame is {size}; rectification needs at least 64x64 pixels")]
+    TooSmall { size: FrameSize },
+    #[error("intrinsics are for {intrinsics}, frames are {frames}, and the aspect ratios differ")]
+    Intrinsics {
+        intrinsics: FrameSize,
+        frames: FrameSize,
+    },
+    #[error("too little texture: {found} features matched, {needed} needed")]
+    TooFewMatches { found: usize, needed: usize },
+    #[error("the camera did not move: median parallax {parallax_px:.2} px (rotation removed)")]
+    NoMotion { parallax_px: f64 },
+    #[error("the motion is not consistent: {inliers} of {matches} matches fit one geometry")]
+    Inconsistent { inliers: usize, matches: usize },
+    #[error("the motion is not sideways: unit baseline ({:.2}, {:.2}, {:.2}), off-axis limit {limit}", direction[0], direction[1], direction[2])]
+    NotSideways { direction: [f64; 3], limit: f64 },
+    #[error("the camera rotated {degrees:.1} degrees between the frames (limit {limit})")]
+    RotationTooLarge { degrees: f64, limit: f64 },
+}
+
+/// The estimated motion between the frames.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MotionEstimate {
+    /// Unit vector from the first camera's centre to the second's, in the first camera's frame
+    /// (x right, y down, z forward).
+    pub direction: [f64; 3],
+    /// Rotation of the second camera relative to the first, degrees.
+    pub rotation_deg: f64,
+    /// The same as an axis × angle vector, radians (first camera's frame).
+    pub rotation_vector: [f64; 3],
+    /// Cross-checked feature matches.
+    pub matches: usize,
+    /// Matches that fit the estimated geometry.
+    pub inliers: usize,
+    /// Median Sampson error of the inliers, pixels.
+    pub median_error_px: f64,
+    /// Median parallax of the inliers with the rotation removed, pixels.
+    pub median_parallax_px: f64,
+    /// The second frame is the left view (the camera moved left, as the paper's drone does).
+    pub second_is_left: bool,
+}
+
+/// A rectified pair: `left` and `right` views with epipolar lines along rows.
+#[derive(Debug, Clone)]
+pub struct Rectified {
+    pub left: GrayImage,
+    pub right: GrayImage,
+    pub estimate: MotionEstimate,
+    /// Maps pixels of the original left-view frame to the rectified left image.
+    pub h_left: [[f64; 3]; 3],
+    /// Maps pixels of the original right-view frame to the rectified right image.
+    pub h_right: [[f64; 3]; 3],
+}
+
+struct Match {
+    a: (f64, f64),
+    b: (f64, f64),
+}
+
+/// BRIEF test pairs from a seeded Gaussian (sigma 6.6 px in the 31x31 patch, as imageproc's
+/// own generator), so descriptors are the same on every run.
+fn test_pairs(seed: u64) -> Vec<TestPair> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xB41E_F000);
+    let mut gauss = || loop {
+        // Box-Muller.
+        let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
+        let v = 16.0 + 6.6 * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
+        if (0.0..31.0).contains(&v) {
+            return v as u32;
+        }
+    };
+    (0..256)
+        .map(|_| TestPair {
+            p0: Point::new(gauss(), gauss()),
+            p1: Point::new(gauss(), gauss()),
+        })
+        .collect()
+}
+
+/// The strongest FAST-9 corner per grid cell, away from the BRIEF patch border.
+fn features(img: &GrayImage, cfg: &RectifyConfig) -> Vec<Point<u32>> {
+    let (w, h) = img.dimensions();
+    let margin = 17;
+    let cell = cfg.grid_cell.max(4);
+    let (gw, gh) = (w.div_ceil(cell) as usize, h.div_ceil(cell) as usize);
+    let mut best: Vec<Option<(f32, Point<u32>)>> = vec![None; gw * gh];
+    for c in imageproc::corners::corners_fast9(img, cfg.fast_threshold) {
+        if c.x < margin || c.y < margin || c.x + margin >= w || c.y + margin >= h {
+            continue;
+        }
+        let k = (c.y / cell) as usize * gw + (c.x / cell) as usize;
+        if best[k].is_none_or(|(s, _)| c.score > s) {
+            best[k] = Some((c.score, Point::new(c.x, c.y)));
+        }
+    }
+    best.into_iter().flatten().map(|(_, p)| p).collect()
+}
+
+// imageproc takes the pairs as `Option<&Vec<_>>`.
+#[allow(clippy::ptr_arg)]
+fn describe(img: &GrayImage, pts: &[Point<u32>], pairs: &Vec<TestPair>) -> Vec<BriefDescriptor> {
+    brief(img, pts, 256, Some(pairs))
+        .map(|(d, _)| d)
+        .unwrap_or_default()
+}
+
+/// Cross-checked ratio-test matches within the search window.
+fn match_features(
+    da: &[BriefDescriptor],
+    db: &[BriefDescriptor],
+    size: FrameSize,
+    cfg: &RectifyConfig,
+) -> Vec<Match> {
+    let (max_dy, max_dx) = (cfg.max_row_shift * size.h(), cfg.max_col_shift * size.w());
+    let best = |from: &BriefDescriptor, to: &[BriefDescriptor]| -> Option<(usize, u32, u32)> {
+        let (fx, fy) = (from.corner.x as f32, from.corner.y as f32);
+        let mut b = (usize::MAX, u32::MAX, u32::MAX);
+        for (j, d) in to.iter().enumerate() {
+            if (d.corner.y as f32 - fy).abs() > max_dy || (d.corner.x as f32 - fx).abs() > max_dx {
+                continue;
+            }
+            let h = from.hamming_distance(d);
+            if h < b.1 {
+                b = (j, h, b.1);
+            } else if h < b.2 {
+                b.2 = h;
+            }
+        }
+        (b.0 != usize::MAX).then_some(b)
+    };
+    da.par_iter()
+        .enumerate()
+        .filter_map(|(i, a)| {
+            let (j, d1, d2) = best(a, db)?;
+            if d1 > cfg.max_hamming || (d1 as f32) >= cfg.ratio * d2 as f32 {
+                return None;
+            }
+            let (back, _, _) = best(&db[j], da)?;
+            (back == i).then(|| Match {
+                a: (a.corner.x as f64, a.corner.y as f64),
+                b: (db[j].corner.x as f64, db[j].corner.y as f64),
+            })
+        })
+        .collect()
+}
+
+/// Refines match positions to sub-pixel precision: the 11x11 patch around each corner of `a`
+/// is compared (zero-mean normalised cross-correlation) with `b` at offsets of ±2 px around
+/// the match, and a parabola through the best score and its neighbours gives the fraction in
+/// x and y. Matches whose best ZNCC is below 0.8 are dropped.
+fn refine(a: &GrayImage, b: &GrayImage, matches: Vec<Match>) -> Vec<Match> {
+    const R: i64 = 5;
+    const S: i64 = 2;
+    let (w, h) = (a.width() as i64, a.height() as i64);
+    let (pa, pb) = (a.as_raw(), b.as_raw());
+    let patch = |img: &[u8], cx: i64, cy: i64| -> Option<Vec<f64>> {
+        if cx - R < 0 || cy - R < 0 || cx + R >= w || cy + R >= h {
+            return None;
+        }
+        let mut v = Vec::with_capacity(((2 * R + 1) * (2 * R + 1)) as usize);
+        for y in cy - R..=cy + R {
+            for x in cx - R..=cx + R {
+                v.push(img[(y * w + x) as usize] as f64);
+            }
+        }
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        v.iter_mut().for_each(|x| *x -= mean);
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        (norm > 1e-6).then(|| v.iter().map(|x| x / norm).collect())
+    };
+    matches
+        .into_par_iter()
+        .filter_map(|m| {
+            let (ax, ay) = (m.a.0 as i64, m.a.1 as i64);
+            let (bx, by) = (m.b.0 as i64, m.b.1 as i64);
+            let ta = patch(pa, ax, ay)?;
+            let mut scores = [[f64::NEG_INFINITY; (2 * S + 1) as usize]; (2 * S + 1) as usize];
+            for dy in -S..=S {
+                for dx in -S..=S {
+                    if let Some(tb) = patch(pb, bx + dx, by + dy) {
+                        scores[(dy + S) as usize][(dx + S) as usize] =
+                            ta.iter().zip(&tb).map(|(p, q)| p * q).sum();
+                    }
+                }
+            }
+            let (mut best, mut bi, mut bj) = (f64::NEG_INFINITY, 0usize, 0usize);
+            for (i, row) in scores.iter().enumerate() {
+                for (j, &v) in row.iter().enumerate() {
+                    if v > best {
+                        (best, bi, bj) = (v, i, j);
+                    }
+                }
+            }
+            let n = (2 * S) as usize;
+            if best < 0.8 || bi == 0 || bj == 0 || bi == n || bj == n {
+                return None;
+            }
+            let frac = |l: f64, c: f64, r: f64| {
+                let den = l - 2.0 * c + r;
+                if den < 0.0 {
+                    (0.5 * (l - r) / den).clamp(-0.5, 0.5)
+                } else {
+                    0.0
+                }
+            };
+            let fx = frac(scores[bi][bj - 1], best, scores[bi][bj + 1]);
+            let fy = frac(scores[bi - 1][bj], best, scores[bi + 1][bj]);
+            Some(Match {
+                a: m.a,
+                b: (
+                    (bx + bj as i64 - S) as f64 + fx,
+                    (by + bi as i64 - S) as f64 + fy,
+                ),
+            })
+        })
+        .collect()
+}
+
+fn normalised(k: &Intrinsics, p: (f64, f64)) -> Vector3<f64> {
+    Vector3::new((p.0 - k.cx) / k.fx, (p.1 - k.cy) / k.fy, 1.0)
+}
+
+/// Least-squares essential matrix from ≥ 8 normalised correspondences (x_bᵀ E x_a = 0),
+/// projected onto the essential manifold (singular values s, s, 0).
+fn eight_point(pairs: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Matrix3<f64>> {
+    let mut ata = SMatrix::<f64, 9, 9>::zeros();
+    for (a, b) in pairs {
+        let row = SMatrix::<f64, 1, 9>::from_row_slice(&[
+            b.x * a.x,
+            b.x * a.y,
+            b.x,
+            b.y * a.x,
+            b.y * a.y,
+            b.y,
+            a.x,
+            a.y,
+            1.0,
+        ]);
+        ata += row.transpose() * row;
+    }
+    let eig = ata.symmetric_eigen();
+    let (imin, _) = eig
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .min_by(|x, y| x.1.total_cmp(y.1))?;
+    let e = eig.eigenvectors.column(imin);
+    let m = Matrix3::new(e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8]);
+    let svd = m.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let s = 0.5 * (svd.singular_values[0] + svd.singular_values[1]);
+    Some(u * Matrix3::from_diagonal(&Vector3::new(s, s, 0.0)) * vt)
+}
+
+/// Signed Sampson residual in pixels (normalised distance times the mean focal length); its
+/// absolute value is the Sampson distance. Least squares needs the sign: with |r| the
+/// Gauss-Newton step points the wrong way near zero.
+fn sampson_signed_px(e: &Matrix3<f64>, a: &Vector3<f64>, b: &Vector3<f64>, f: f64) -> f64 {
+    let ea = e * a;
+    let etb = e.transpose() * b;
+    let num = b.dot(&ea);
+    let den = ea.x * ea.x + ea.y * ea.y + etb.x * etb.x + etb.y * etb.y;
+    if den <= 0.0 {
+        f64::INFINITY
+    } else {
+        num / den.sqrt() * f
+    }
+}
+
+/// Sampson distance in pixels.
+fn sampson_px(e: &Matrix3<f64>, a: &Vector3<f64>, b: &Vector3<f64>, f: f64) -> f64 {
+    sampson_signed_px(e, a, b, f).abs()
+}
+
+/// Rotation and translation (X_b = R X_a + t, |t| = 1) from E: the candidate that puts most
+/// points in front of both cameras.
+fn decompose(
+    e: &Matrix3<f64>,
+    pairs: &[(Vector3<f64>, Vector3<f64>)],
+) -> Option<(Matrix3<f64>, Vector3<f64>)> {
+    let svd = e.svd(true, true);
+    let (mut u, mut vt) = (svd.u?, svd.v_t?);
+    if u.determinant() < 0.0 {
+        u.column_mut(2).neg_mut();
+    }
+    if vt.determinant() < 0.0 {
+        vt.row_mut(2).neg_mut();
+    }
+    let w = Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+    let t = u.column(2).into_owned();
+    let cands = [
+        (u * w * vt, t),
+        (u * w * vt, -t),
+        (u * w.transpose() * vt, t),
+        (u * w.transpose() * vt, -t),
+    ];
+    cands.into_iter().max_by_key(|(r, t)| {
+        pairs
+            .iter()
+            .filter(|(a, b)| {
+                // Depths s_a, s_b with s_b b = s_a R a + t, least squares.
+                let ra = r * a;
+                let m = nalgebra::Matrix3x2::from_columns(&[ra, -b]);
+                let Some(inv) = (m.transpose() * m).try_inverse() else {
+                    return false;
+                };
+                let s = inv * m.transpose() * (-t);
+                s[0] > 0.0 && s[1] > 0.0
+            })
+            .count()
+    })
+}
+
+fn skew(t: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0)
+}
+
+/// Levenberg–Marquardt on the (Cauchy-robustified) Sampson errors of the inliers over the 5 degrees of freedom of
+/// the motion (rotation increment ω, translation direction on the sphere); the linear 8-point
+/// fit minimises an algebraic error, which is biased when the parallax is a few pixels.
+fn refine_motion(
+    r0: Matrix3<f64>,
+    t0: Vector3<f64>,
+    pairs: &[(Vector3<f64>, Vector3<f64>)],
+    f: f64,
+) -> (Matrix3<f64>, Vector3<f64>) {
+    let model =
+        |r: &Matrix3<f64>, t: &Vector3<f64>, p: &[f64; 5]| -> (Matrix3<f64>, Vector3<f64>) {
+            let rr = nalgebra::Rotation3::from_scaled_axis(Vector3::new(p[0], p[1], p[2]))
+                .into_inner()
+                * r;
+            // Tangent basis of the sphere at t.
+            let helper = if t.x.abs() < 0.9 {
+                Vector3::x()
+            } else {
+                Vector3::y()
+            };
+            let b1 = t.cross(&helper).normalize();
+            let b2 = t.cross(&b1);
+            ((rr), (t + b1 * p[3] + b2 * p[4]).normalize())
+        };
+    let residuals = |r: &Matrix3<f64>, t: &Vector3<f64>| -> Vec<f64> {
+        let e = skew(t) * r;
+        // Cauchy loss as a residual transform, so a few wrong matches cannot drag the motion:
+        // cost = sum c^2 ln(1 + (r / c)^2), c = 0.5 px.
+        const C: f64 = 0.5;
+        pairs
+            .iter()
+            .map(|(a, b)| {
+                let r = sampson_signed_px(&e, a, b, f);
+                r.signum() * C * (1.0 + (r / C).powi(2)).ln().sqrt()
+            })
+            .collect()
+    };
+    let cost = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>();
+    let (mut r, mut t) = (r0, t0);
+    let mut lambda = 1e-3;
+    let mut cur = residuals(&r, &t);
+    for _ in 0..200 {
+        let h = 1e-7;
+        let n = cur.len();
+        let mut j = nalgebra::DMatrix::<f64>::zeros(n, 5);
+        for k in 0..5 {
+            let mut p = [0.0; 5];
+            p[k] = h;
+            let (rk, tk) = model(&r, &t, &p);
+            let rk_res = residuals(&rk, &tk);
+            for i in 0..n {
+                j[(i, k)] = (rk_res[i] - cur[i]) / h;
+            }
+        }
+        let jt = j.transpose();
+        let g = &jt * nalgebra::DVector::from_vec(cur.clone());
+        let mut hm = &jt * &j;
+        for k in 0..5 {
+            hm[(k, k)] *= 1.0 + lambda;
+        }
+        let Some(step) = hm.lu().solve(&(-g)) else {
+            break;
+        };
+        let p = [step[0], step[1], step[2], step[3], step[4]];
+        let (rn, tn) = model(&r, &t, &p);
+        let next = residuals(&rn, &tn);
+        if cost(&next) < cost(&cur) {
+            (r, t, cur) = (rn, tn, next);
+            lambda = (lambda * 0.3).max(1e-9);
+            if step.norm() < 1e-12 {
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e6 {
+                break;
+            }
+        }
+    }
+    (r, t)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// The sub-pixel feature matches between frames `a` and `b`, as ((xa, ya), (xb, yb)) pixels,
+/// for diagnostics and pictures.
+pub fn feature_matches(
+    a: &GrayImage,
+    b: &GrayImage,
+    cfg: &RectifyConfig,
+) -> Vec<((f64, f64), (f64, f64))> {
+    let pairs_t = test_pairs(cfg.seed);
+    let size = FrameSize::new(a.width(), a.height());
+    let (fa, fb) = rayon::join(|| features(a, cfg), || features(b, cfg));
+    let (da, db) = rayon::join(|| describe(a, &fa, &pairs_t), || describe(b, &fb, &pairs_t));
+    refine(a, b, match_features(&da, &db, size, cfg))
+        .into_iter()
+        .map(|m| (m.a, m.b))
+        .collect()
+}
+
+/// Estimates the motion between frame `a` and frame `b` (same camera `k`), without warping.
+/// Returns the estimate and `(R, t)` with `X_b = R X_a + t`.
+pub fn estimate(
+    a: &GrayImage,
+    b: &GrayImage,
+    k: &Intrinsics,
+    cfg: &RectifyConfig,
+) -> Result<(MotionEstimate, Matrix3<f64>, Vector3<f64>), RectifyError> {
+    let (sa, sb) = (
+        FrameSize::new(a.width(), a.height()),
+        FrameSize::new(b.width(), b.height()),
+    );
+    if sa != sb {
+        return Err(RectifyError::SizeMismatch {
+            first: sa,
+            second: sb,
+        });
+    }
+    if sa.width < 64 || sa.height < 64 {
+        return Err(RectifyError::TooSmall { size: sa });
+    }
+    if (k.size.w() / k.size.h() - sa.w() / sa.h()).abs() > 0.01 {
+        return Err(RectifyError::Intrinsics {
+            intrinsics: k.size,
+            frames: sa,
+        });
+    }
+    let k = k.scaled_to(sa);
+    let pairs_t = test_pairs(cfg.seed);
+    let (fa, fb) = rayon::join(|| features(a, cfg), || features(b, cfg));
+    let (da, db) = rayon::join(|| describe(a, &fa, &pairs_t), || describe(b, &fb, &pairs_t));
+    let matches = refine(a, b, match_features(&da, &db, sa, cfg));
+    if matches.len() < cfg.min_inliers.max(8) {
+        return Err(RectifyError::TooFewMatches {
+            found: matches.len(),
+            needed: cfg.min_inliers.max(8),
+        });
+    }
+    // Nothing moved: the matches do not move either (checked before fitting, because an
+    // essential matrix fitted to no parallax is noise).
+    let raw_parallax = median(
+        matches
+            .iter()
+            .map(|m| ((m.a.0 - m.b.0).powi(2) + (m.a.1 - m.b.1).powi(2)).sqrt())
+            .collect(),
+    );
+    if raw_parallax < cfg.min_parallax_px {
+        return Err(RectifyError::NoMotion {
+            parallax_px: raw_parallax,
+        });
+    }
+    let norm: Vec<(Vector3<f64>, Vector3<f64>)> = matches
+        .iter()
+        .map(|m| (normalised(&k, m.a), normalised(&k, m.b)))
+        .collect();
+    let f = 0.5 * (k.fx + k.fy);
+    let inliers_of = |e: &Matrix3<f64>| -> Vec<usize> {
+        (0..norm.len())
+            .filter(|&i| sampson_px(e, &norm[i].0, &norm[i].1, f) < cfg.inlier_px)
+            .collect()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut best: Vec<usize> = Vec::new();
+    for _ in 0..cfg.ransac_iterations {
+        let mut idx = [0usize; 8];
+        for i in 0..8 {
+            loop {
+                let c = rng.random_range(0..norm.len());
+                if !idx[..i].contains(&c) {
+                    idx[i] = c;
+                    break;
+                }
+            }
+        }
+        let sample: Vec<_> = idx.iter().map(|&i| norm[i]).collect();
+        let Some(e) = eight_point(&sample) else {
+            continue;
+        };
+        let inl = inliers_of(&e);
+        if inl.len() > best.len() {
+            best = inl;
+        }
+    }
+    // Re-fit on all inliers, then take the inliers of the re-fit.
+    let refit = |ids: &[usize]| eight_point(&ids.iter().map(|&i| norm[i]).collect::<Vec<_>>());
+    // Two starting points, each refined with a shrinking inlier threshold: the RANSAC model,
+    // and the manoeuvre's own prior (no rotation, a sideways slide). Far points fit any
+    // translation, so RANSAC alone can settle on a model that explains only the background;
+    // the prior start finds the one that explains the near points too.
+    let sampson_all = |r: &Matrix3<f64>, t: &Vector3<f64>| -> Vec<f64> {
+        let e = skew(t) * r;
+        norm.iter().map(|(a, b)| sampson_px(&e, a, b, f)).collect()
+    };
+    let anneal =
+        |mut r: Matrix3<f64>, mut t: Vector3<f64>| -> (Matrix3<f64>, Vector3<f64>, Vec<usize>) {
+            for th in [
+                8.0 * cfg.inlier_px,
+                4.0 * cfg.inlier_px,
+                2.0 * cfg.inlier_px,
+                cfg.inlier_px,
+                cfg.inlier_px,
+            ] {
+                let ids: Vec<usize> = sampson_all(&r, &t)
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, e)| **e < th)
+                    .map(|(i, _)| i)
+                    .collect();
+                if ids.len() < 8 {
+                    break;
+                }
+                let sub: Vec<_> = ids.iter().map(|&i| norm[i]).collect();
+                (r, t) = refine_motion(r, t, &sub, f);
+            }
+            let ids = sampson_all(&r, &t)
+                .iter()
+                .enumerate()
+                .filter(|(_, e)| **e < cfg.inlier_px)
+                .map(|(i, _)| i)
+                .collect();
+            (r, t, ids)
+        };
+    let mut starts = vec![(Matrix3::identity(), Vector3::x())];
+    if let Some(e) = refit(&best) {
+        let in_pairs: Vec<_> = inliers_of(&e).iter().map(|&i| norm[i]).collect();
+        if let Some(rt) = decompose(&e, &in_pairs) {
+            starts.push(rt);
+        }
+    }
+    let (r, t, inl) = starts
+        .into_iter()
+        .map(|(r, t)| anneal(r, t))
+        .max_by_key(|(_, _, ids)| ids.len())
+        .expect("at least the prior");
+    if inl.len() < cfg.min_inliers || (inl.len() as f64) < cfg.min_inlier_ratio * norm.len() as f64
+    {
+        return Err(RectifyError::Inconsistent {
+            inliers: inl.len(),
+            matches: norm.len(),
+        });
+    }
+    // E fixes t only up to sign: keep the sign that puts the points in front of both cameras.
+    let in_pairs: Vec<_> = inl.iter().map(|&i| norm[i]).collect();
+    let e = skew(&t) * r;
+    let t = match decompose(&e, &in_pairs) {
+        Some((_, td)) if td.dot(&t) < 0.0 => -t,
+        _ => t,
+    };
+    let angle = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    let rot = nalgebra::Rotation3::from_matrix_unchecked(r);
+    let rv = rot.scaled_axis();
+    // Centre of camera b in a's frame: C = -Rᵀ t.
+    let c = -(r.transpose() * t);
+    let dir = c.normalize();
+    // Parallax with the rotation removed: b's points rotated back into a's orientation.
+    let kx = |v: &Vector3<f64>| (k.fx * v.x / v.z + k.cx, k.fy * v.y / v.z + k.cy);
+    let parallax = median(
+        inl.iter()
+            .map(|&i| {
+                let (a, b) = &norm[i];
+                let back = r.transpose() * b;
+                let (pa, pb) = (kx(a), kx(&back));
+                ((pa.0 - pb.0).powi(2) + (pa.1 - pb.1).powi(2)).sqrt()
+            })
+            .collect(),
+    );
+    let errors = median(
+        inl.iter()
+            .map(|&i| sampson_px(&e, &norm[i].0, &norm[i].1, f))
+            .collect(),
+    );
+    let est = MotionEstimate {
+        direction: [dir.x, dir.y, dir.z],
+        rotation_deg: angle.to_degrees(),
+        rotation_vector: [rv.x, rv.y, rv.z],
+        matches: norm.len(),
+        inliers: inl.len(),
+        median_error_px: errors,
+        median_parallax_px: parallax,
+        second_is_left: dir.x < 0.0,
+    };
+    if parallax < cfg.min_parallax_px {
+        return Err(RectifyError::NoMotion {
+            parallax_px: parallax,
+        });
+    }
+    if dir.y.abs() > cfg.max_off_axis || dir.z.abs() > cfg.max_off_axis {
+        return Err(RectifyError::NotSideways {
+            direction: est.direction,
+            limit: cfg.max_off_axis,
+        });
+    }
+    if est.rotation_deg > cfg.max_rotation_deg {
+        return Err(RectifyError::RotationTooLarge {
+            degrees: est.rotation_deg,
+            limit: cfg.max_rotation_deg,
+        });
+    }
+    Ok((est, r, t))
+}
+
+/// Warps `img` by the homography `h` (source pixel → output pixel), bilinear, edges clamped.
+pub fn warp(img: &GrayImage, h: &Matrix3<f64>) -> GrayImage {
+    let (w, hh) = img.dimensions();
+    let inv = h.try_inverse().unwrap_or_else(Matrix3::identity);
+    let src = img.as_raw();
+    let at = |x: i64, y: i64| {
+        src[(y.clamp(0, hh as i64 - 1) * w as i64 + x.clamp(0, w as i64 - 1)) as usize] as f64
+    };
+    let mut out = vec![0u8; (w * hh) as usize];
+    out.par_chunks_mut(w as usize)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, o) in row.iter_mut().enumerate() {
+                let p = inv * Vector3::new(x as f64, y as f64, 1.0);
+                let (sx, sy) = (p.x / p.z, p.y / p.z);
+                let (x0, y0) = (sx.floor(), sy.floor());
+                let (fx, fy) = (sx - x0, sy - y0);
+                let (x0, y0) = (x0 as i64, y0 as i64);
+                let v = (at(x0, y0) * (1.0 - fx) + at(x0 + 1, y0) * fx) * (1.0 - fy)
+                    + (at(x0, y0 + 1) * (1.0 - fx) + at(x0 + 1, y0 + 1) * fx) * fy;
+                *o = v.round().clamp(0.0, 255.0) as u8;
+            }
+        });
+    GrayImage::from_raw(w, hh, out).expect("w*h pixels")
+}
+
+fn to_array(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [
+        [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+        [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+        [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+    ]
+}
+
+/// Estimates the motion from frame `a` to frame `b` and rectifies the pair; the output is
+/// ordered as left and right views whichever way the camera moved.
+pub fn rectify(
+    a: &GrayImage,
+    b: &GrayImage,
+    k: &Intrinsics,
+    cfg: &RectifyConfig,
+) -> Result<Rectified, RectifyError> {
+    let (est, r, _t) = estimate(a, b, k, cfg)?;
+    let k = k.scaled_to(FrameSize::new(a.width(), a.height()));
+    let kk = Matrix3::new(k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0);
+    let kinv = kk.try_inverse().expect("fx, fy > 0");
+    let d = Vector3::from(est.direction);
+    // New x axis: from the left camera to the right one.
+    let r1 = if d.x >= 0.0 { d } else { -d };
+    // Mean optical axis of the two cameras, in a's frame (b's z axis is Rᵀ ẑ).
+    let zb = r.transpose() * Vector3::z();
+    let zm = (Vector3::z() + zb).normalize();
+    let r2 = zm.cross(&r1).normalize();
+    let r3 = r1.cross(&r2);
+    let rrect = Matrix3::from_rows(&[r1.transpose(), r2.transpose(), r3.transpose()]);
+    let ha = kk * rrect * kinv;
+    let hb = kk * rrect * r.transpose() * kinv;
+    let (wa, wb) = rayon::join(|| warp(a, &ha), || warp(b, &hb));
+    Ok(if est.second_is_left {
+        Rectified {
+            left: wb,
+            right: wa,
+            estimate: est,
+            h_left: to_array(&hb),
+            h_right: to_array(&ha),
+        }
+    } else {
+        Rectified {
+            left: wa,
+            right: wb,
+            estimate: est,
+            h_left: to_array(&ha),
+            h_right: to_array(&hb),
+        }
+    })
+}
