@@ -1,12 +1,13 @@
 //! dfinfer: the lean deepfly runtime. Today: dense disparity from a pair of files.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use deepfly_core::atomic::write_atomic;
 use deepfly_core::disparity::{NormaliseConfig, write_pfm};
 use deepfly_core::waypoint::Intrinsics;
 use deepfly_stereo::eval::load_grey;
-use deepfly_stereo::{SgmConfig, match_rectified};
+use deepfly_stereo::rectify::RectifyConfig;
+use deepfly_stereo::{SgmConfig, match_rectified, translation_pair};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -20,12 +21,13 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Dense disparity of LEFT from a sideways pair (the camera moved right from LEFT to
-    /// RIGHT, or a rectified stereo pair); writes the 0–255 map the network sees.
+    /// Dense disparity from a sideways pair: the motion is estimated from the frames, both are
+    /// rectified, and the map of the left view (whichever frame that is) is written as the
+    /// 0–255 map the network sees.
     Disparity {
-        /// First frame (left view). Colour images are converted to grey.
+        /// First frame (with --rectified: the left view). Colour images are converted to grey.
         left: PathBuf,
-        /// Second frame (right view).
+        /// Second frame (with --rectified: the right view).
         right: PathBuf,
         /// 8-bit normalised disparity PNG.
         #[arg(short, long)]
@@ -92,23 +94,25 @@ fn disparity(
     };
     let l = load_grey(left)?;
     let r = load_grey(right)?;
-    if !rectified {
-        // Rectification of an unrectified translation pair (feature matching + RANSAC) is
-        // the next step of deepfly-stereo; until it lands, say so instead of matching
-        // unrectified rows into a wrong map.
-        let _ = k;
-        bail!(
-            "rectifying an unrectified pair is not implemented yet; pass --rectified if {} and {} are already rectified",
-            left.display(),
-            right.display()
-        );
-    }
     let cfg = SgmConfig {
         max_disparity,
         ..SgmConfig::default()
     };
-    let out = match_rectified(&l, &r, &cfg)
-        .with_context(|| format!("matching {} and {}", left.display(), right.display()))?;
+    let (out, estimate) = if rectified {
+        let out = match_rectified(&l, &r, &cfg)
+            .with_context(|| format!("matching {} and {}", left.display(), right.display()))?;
+        (out, None)
+    } else {
+        let p =
+            translation_pair(&l, &r, &k, &RectifyConfig::default(), &cfg).with_context(|| {
+                format!(
+                    "turning {} and {} into a map",
+                    left.display(),
+                    right.display()
+                )
+            })?;
+        (p.stereo, Some(p.rectified.estimate))
+    };
     let grey = out.grey(&NormaliseConfig::default());
     let mut png = Vec::new();
     grey.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
@@ -123,6 +127,7 @@ fn disparity(
                 "size": [l.width(), l.height()],
                 "max_disparity": max_disparity,
                 "matched_fraction": out.matched_fraction,
+                "motion": estimate,
                 "timings_ms": out.timings,
             })
         );

@@ -113,14 +113,33 @@ fn bad_inputs_are_named() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).contains("junk.png"), "{}", text(&o));
+    // The same frame twice (Bebop aspect, random 4 px blocks for features): the manoeuvre
+    // failed, and no map is made from it.
+    let mut seed = 12345u32;
+    let blocks: Vec<u8> = (0..80 * 46)
+        .map(|_| {
+            seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            (seed >> 24) as u8
+        })
+        .collect();
+    let frame = dir.path().join("frame.png");
+    image::GrayImage::from_fn(320, 184, |x, y| {
+        image::Luma([blocks[(y / 4 * 80 + x / 4) as usize]])
+    })
+    .save(&frame)
+    .unwrap();
     let o = dfinfer(&[
         "disparity",
-        a.to_str().unwrap(),
-        a.to_str().unwrap(),
+        frame.to_str().unwrap(),
+        frame.to_str().unwrap(),
         "-o",
         out.to_str().unwrap(),
     ]);
     assert!(!o.status.success());
-    assert!(text(&o).contains("pass --rectified"), "{}", text(&o));
+    assert!(
+        text(&o).contains("rectification failed: the camera did not move"),
+        "{}",
+        text(&o)
+    );
     assert!(!out.exists(), "no map written on failure");
 }

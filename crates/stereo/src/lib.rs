@@ -100,6 +100,47 @@ impl StereoOutput {
     }
 }
 
+/// Why a translation pair gives no map.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PairError {
+    /// The manoeuvre failed or the frames cannot be rectified (paper Table 1, failure (1)).
+    #[error("rectification failed")]
+    Rectify(#[from] rectify::RectifyError),
+    #[error(transparent)]
+    Stereo(#[from] StereoError),
+}
+
+/// A translation pair turned into a map.
+#[derive(Debug, Clone)]
+pub struct PairOutput {
+    /// The rectified views (left first, whichever frame that was).
+    pub rectified: rectify::Rectified,
+    /// Dense disparity of the rectified left view.
+    pub stereo: StereoOutput,
+    /// Rectification time, milliseconds.
+    pub rectify_ms: f64,
+}
+
+/// The whole of §3.1: frames `a` and `b` of a sideways manoeuvre → motion estimate →
+/// rectified pair → dense disparity of the left view.
+pub fn translation_pair(
+    a: &GrayImage,
+    b: &GrayImage,
+    k: &deepfly_core::waypoint::Intrinsics,
+    rect: &rectify::RectifyConfig,
+    sgm: &SgmConfig,
+) -> Result<PairOutput, PairError> {
+    let t0 = Instant::now();
+    let rectified = rectify::rectify(a, b, k, rect)?;
+    let rectify_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let stereo = match_rectified(&rectified.left, &rectified.right, sgm)?;
+    Ok(PairOutput {
+        rectified,
+        stereo,
+        rectify_ms,
+    })
+}
+
 /// Smallest image side accepted.
 pub const MIN_SIDE: u32 = 16;
 

@@ -253,3 +253,48 @@ fn failed_manoeuvres_are_typed_errors() {
         Err(RectifyError::SizeMismatch { .. })
     ));
 }
+
+/// The whole chain on an unrectified pair: the near plane (4 m) and the background (25 m) get
+/// their disparities f·B/Z = 280 · 0.2512 / Z: 17.6 px and 2.81 px.
+#[test]
+fn translation_pair_to_disparity() {
+    use deepfly_stereo::{SgmConfig, translation_pair};
+    let world = World {
+        noise: Noise::new(21),
+    };
+    let (c, r) = (Vector3::new(0.25, 0.015, -0.02), rot(0.3, 0.4, 0.6));
+    let a = world.render(&Matrix3::identity(), Vector3::zeros());
+    let b = world.render(&r, c);
+    let sgm = SgmConfig {
+        max_disparity: 32,
+        ..SgmConfig::default()
+    };
+    let out = translation_pair(&a, &b, &K, &RectifyConfig::default(), &sgm).unwrap();
+    let d = &out.stereo.disparity;
+    let baseline = c.norm();
+    for (p, z) in [
+        (Vector3::new(0.1, 0.45, 4.0), 4.0),
+        (Vector3::new(4.0, 3.0, 25.0), 25.0),
+    ] {
+        let (u, v) = apply(
+            &out.rectified.h_left,
+            project(&Matrix3::identity(), Vector3::zeros(), p),
+        );
+        let mut around: Vec<f32> = Vec::new();
+        for dy in -2..=2 {
+            for dx in -2..=2 {
+                around.push(d.get(
+                    (u.round() as i64 + dx) as u32,
+                    (v.round() as i64 + dy) as u32,
+                ));
+            }
+        }
+        around.sort_by(f32::total_cmp);
+        let got = around[12] as f64;
+        let want = K.fx * baseline / z;
+        assert!(
+            (got - want).abs() < 0.5,
+            "at {z} m: disparity {got:.2}, expected {want:.2}"
+        );
+    }
+}
