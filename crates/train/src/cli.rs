@@ -87,6 +87,22 @@ pub enum DataCommand {
         #[arg(long, default_value_t = 1)]
         copies: u64,
     },
+    /// Turn a folder of captured pairs into an unlabelled dataset: each subfolder holds the
+    /// two frames of one manoeuvre (`a.*` and `b.*`, rectified here) or a rectified stereo
+    /// pair (`left.*` and `right.*`). Pairs that fail are listed and skipped.
+    FromPairs {
+        /// Folder of pair folders.
+        dir: PathBuf,
+        /// New dataset folder.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Camera calibration (ROS camera_info YAML); default: the Bebop 1's.
+        #[arg(long)]
+        intrinsics: Option<PathBuf>,
+        /// Disparities searched.
+        #[arg(long, default_value_t = 64)]
+        max_disparity: usize,
+    },
     /// Generate the procedural sample dataset (datasets/sample is `--count 36 --seed 7`).
     Sample {
         /// Output dataset folder.

@@ -52,6 +52,12 @@ pub fn run(cmd: DataCommand) -> Result<ExitCode> {
             seed,
             copies,
         } => augment(&dataset, &output, &config, seed, copies).map(|_| ExitCode::SUCCESS),
+        DataCommand::FromPairs {
+            dir,
+            output,
+            intrinsics,
+            max_disparity,
+        } => from_pairs(&dir, &output, intrinsics.as_deref(), max_disparity),
         DataCommand::Sample {
             output,
             count,
@@ -483,4 +489,149 @@ fn sibling(path: &Path, suffix: &str) -> PathBuf {
         .unwrap_or_else(|| "dataset".into());
     name.push(suffix);
     path.with_file_name(name)
+}
+
+/// One pair folder: its frames and whether they are already rectified.
+fn pair_files(dir: &Path) -> Option<(PathBuf, PathBuf, bool)> {
+    let find = |stem: &str| {
+        ["png", "jpg", "jpeg", "pgm", "ppm"]
+            .iter()
+            .map(|e| dir.join(format!("{stem}.{e}")))
+            .find(|p| p.exists())
+    };
+    match (find("a"), find("b"), find("left"), find("right")) {
+        (Some(a), Some(b), _, _) => Some((a, b, false)),
+        (_, _, Some(l), Some(r)) => Some((l, r, true)),
+        _ => None,
+    }
+}
+
+/// `data from-pairs`: captured pairs → an unlabelled dataset of normalised maps with raw
+/// disparity beside them. Exit code 1 when any pair was rejected.
+pub fn from_pairs(
+    dir: &Path,
+    output: &Path,
+    intrinsics: Option<&Path>,
+    max_disparity: usize,
+) -> Result<ExitCode> {
+    use deepfly_core::disparity::NormaliseConfig;
+    use deepfly_core::waypoint::Intrinsics;
+    use deepfly_stereo::{SgmConfig, match_rectified, rectify::RectifyConfig, translation_pair};
+    let k = match intrinsics {
+        Some(p) => Intrinsics::load_camera_info(p)?,
+        None => Intrinsics::BEBOP1,
+    };
+    let mut folders: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    folders.sort();
+    let pairs: Vec<(String, PathBuf, PathBuf, bool)> = folders
+        .iter()
+        .filter_map(|f| {
+            let (a, b, rect) = pair_files(f)?;
+            Some((f.file_name()?.to_string_lossy().into_owned(), a, b, rect))
+        })
+        .collect();
+    if pairs.is_empty() {
+        bail!(
+            "{}: no pair folders (each needs a.* and b.*, or left.* and right.*)",
+            dir.display()
+        );
+    }
+    let sgm = SgmConfig {
+        max_disparity,
+        ..SgmConfig::default()
+    };
+    let progress = Progress::new(pairs.len() as u64, "pairs");
+    let mut writer: Option<DatasetWriter> = None;
+    let mut rejected = Vec::new();
+    let mut used: std::collections::HashSet<String> = std::collections::HashSet::new();
+    for (name, a, b, rect) in &pairs {
+        progress.inc();
+        let result = (|| -> Result<(image::GrayImage, deepfly_core::disparity::DisparityMap)> {
+            let (fa, fb) = (
+                deepfly_stereo::eval::load_grey(a)?,
+                deepfly_stereo::eval::load_grey(b)?,
+            );
+            let out = if *rect {
+                match_rectified(&fa, &fb, &sgm)?
+            } else {
+                translation_pair(&fa, &fb, &k, &RectifyConfig::default(), &sgm)?.stereo
+            };
+            Ok((out.grey(&NormaliseConfig::default()), out.disparity))
+        })();
+        let (map, disp) = match result {
+            Ok(v) => v,
+            Err(e) => {
+                rejected.push(format!("{name}: {e:#}"));
+                continue;
+            }
+        };
+        let size = disp.size;
+        if writer.is_none() {
+            writer = Some(DatasetWriter::create(
+                output,
+                &output
+                    .file_name()
+                    .map_or("pairs".into(), |n| n.to_string_lossy().into_owned()),
+                size,
+                true,
+                Provenance {
+                    source: format!("pairs:{}", dir.display()),
+                    command: Some(format!(
+                        "dftrain data from-pairs {} -o {} --max-disparity {max_disparity}",
+                        dir.display(),
+                        output.display()
+                    )),
+                    description: Some("normalised disparity of captured pairs, unlabelled".into()),
+                },
+            )?);
+        }
+        let w = writer.as_mut().expect("created above");
+        // Folder names become ids; anything unsafe is replaced.
+        let mut id: String = name
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || "._-".contains(c) {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        if !deepfly_core::dataset::valid_id(&id) || used.contains(&id) {
+            id = format!("pair{:06}", used.len());
+        }
+        match w.add(&id, "train", &map, Some(&disp), &Label::default()) {
+            Ok(()) => {
+                used.insert(id);
+            }
+            Err(e) => rejected.push(format!("{name}: {e}")),
+        }
+    }
+    progress.finish();
+    for r in &rejected {
+        println!("rejected {r}");
+    }
+    let Some(w) = writer else {
+        bail!(
+            "{}: every pair was rejected; no dataset written",
+            dir.display()
+        );
+    };
+    let ds = w.finish()?;
+    println!(
+        "wrote {} maps to {} ({} rejected)",
+        ds.samples().len(),
+        output.display(),
+        rejected.len()
+    );
+    Ok(if rejected.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
 }

@@ -329,3 +329,66 @@ fn augment_mirrors_labels_with_maps() {
         text(&o)
     );
 }
+
+#[test]
+fn from_pairs_makes_an_unlabelled_dataset() {
+    let shared = repo().join("../shared/stereo");
+    if !shared.exists() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "CI must have {}",
+            shared.display()
+        );
+        eprintln!("skipped: {} not found", shared.display());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let pairs = dir.path().join("pairs");
+    for scene in ["motorcycle_640x368", "kitti12_000000_crop640"] {
+        let d = pairs.join(scene);
+        fs::create_dir_all(&d).unwrap();
+        fs::copy(shared.join(scene).join("left.png"), d.join("left.png")).unwrap();
+        fs::copy(shared.join(scene).join("right.png"), d.join("right.png")).unwrap();
+    }
+    // A failed manoeuvre: the same frame twice.
+    let bad = pairs.join("still");
+    fs::create_dir_all(&bad).unwrap();
+    fs::copy(
+        shared.join("motorcycle_640x368/left.png"),
+        bad.join("a.png"),
+    )
+    .unwrap();
+    fs::copy(
+        shared.join("motorcycle_640x368/left.png"),
+        bad.join("b.png"),
+    )
+    .unwrap();
+    let o = dftrain(dir.path(), &["data", "from-pairs", "pairs", "-o", "ds"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let out = text(&o);
+    assert!(
+        out.contains("rejected still: ") && out.contains("did not move"),
+        "{out}"
+    );
+    assert!(out.contains("wrote 2 maps"), "{out}");
+    let ds = Dataset::open(dir.path().join("ds")).unwrap();
+    assert_eq!(ds.samples().len(), 2);
+    assert!(
+        ds.samples()
+            .iter()
+            .all(|s| s.label.state == LabelState::Unlabelled)
+    );
+    // Raw disparity is beside each map, and the map is its normalisation.
+    let raw = ds.load_raw("motorcycle_640x368").unwrap();
+    assert!(raw.data.iter().all(|v| v.is_finite()));
+    let map = ds.load_map("motorcycle_640x368").unwrap();
+    let again = deepfly_core::disparity::normalise(&raw, &Default::default());
+    let worst = map
+        .as_raw()
+        .iter()
+        .zip(again.as_raw())
+        .map(|(a, b)| (*a as i32 - *b as i32).abs())
+        .max()
+        .unwrap();
+    assert!(worst <= 1);
+}
