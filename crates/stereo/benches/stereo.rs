@@ -5,7 +5,7 @@
 
 use deepfly_core::disparity::read_pfm;
 use deepfly_stereo::eval::{Scene, Scores, scenes_in, score};
-use deepfly_stereo::{SgmConfig, Timings, match_rectified};
+use deepfly_stereo::{Matcher, SgmConfig, Timings};
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::Path;
@@ -22,6 +22,8 @@ struct Row {
     disparities: usize,
     deepfly: Scores,
     deepfly_ms: f64,
+    /// The first call, which also allocates (and page-faults) the working memory.
+    deepfly_first_call_ms: f64,
     deepfly_stages_ms: Timings,
     opencv: Option<Scores>,
     opencv_filled: Option<Scores>,
@@ -80,10 +82,17 @@ fn main() {
             max_disparity: scene.disparities(),
             ..SgmConfig::default()
         };
+        // One matcher per scene, as a flight loop keeps one: a warm-up call, then timed runs.
+        let mut matcher = Matcher::new(cfg).unwrap();
+        let first_ms = matcher
+            .run(&scene.left, &scene.right)
+            .unwrap()
+            .timings
+            .total_ms;
         let mut times = Vec::new();
         let mut last = None;
         for _ in 0..runs {
-            let o = match_rectified(&scene.left, &scene.right, &cfg).unwrap();
+            let o = matcher.run(&scene.left, &scene.right).unwrap();
             times.push(o.timings.total_ms);
             last = Some(o);
         }
@@ -99,6 +108,7 @@ fn main() {
             disparities: cfg.max_disparity,
             deepfly: score(&o.disparity.data, &scene.gt, &scene.mask),
             deepfly_ms: median(times),
+            deepfly_first_call_ms: first_ms,
             deepfly_stages_ms: o.timings,
             opencv: peer_score(""),
             opencv_filled: peer_score("_filled"),

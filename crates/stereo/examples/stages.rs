@@ -1,22 +1,21 @@
-//! Times each stage alone on one thread at 640x368x64 (for optimisation work).
-use deepfly_stereo::sgm::{Dims, Penalties, pass};
-use std::time::Instant;
+//! Times dense matching on one scene (default motorcycle_640x368) with a kept Matcher, for
+//! optimisation work: `cargo run --release -p deepfly-stereo --example stages [SCENE_DIR]`.
+use deepfly_stereo::eval::Scene;
+use deepfly_stereo::{Matcher, SgmConfig};
+use std::path::PathBuf;
+
 fn main() {
-    let (w, h, d) = (640, 368, 64);
-    let cost: Vec<u8> = (0..w * h * d).map(|i| ((i * 7919) % 63) as u8).collect();
-    let mut out = vec![0u16; cost.len()];
-    for _ in 0..3 {
-        let t = Instant::now();
-        pass(
-            &cost,
-            Dims { w, h, d },
-            Penalties { p1: 10, p2: 120 },
-            true,
-            &mut out,
-        );
-        println!(
-            "one pass, one thread: {:.1} ms",
-            t.elapsed().as_secs_f64() * 1e3
-        );
+    let dir = std::env::args()
+        .nth(1)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("../../../shared/stereo/motorcycle_640x368")
+        });
+    let scene = Scene::load(&dir).unwrap();
+    let mut m = Matcher::new(SgmConfig::default()).unwrap();
+    for i in 0..6 {
+        let o = m.run(&scene.left, &scene.right).unwrap();
+        println!("run {i}: {:?}", o.timings);
     }
 }

@@ -15,6 +15,13 @@ pub const MAX_COST: u8 = 62;
 /// Census descriptor per pixel: bit k is set when neighbour k is darker than the centre. Pixels
 /// outside the image are replaced by the nearest edge pixel.
 pub fn census(img: &GrayImage) -> Vec<u64> {
+    let mut out = Vec::new();
+    census_into(img, &mut out);
+    out
+}
+
+/// [`census`] into a reused buffer.
+pub fn census_into(img: &GrayImage, out: &mut Vec<u64>) {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let (rx, ry) = ((WINDOW_W / 2) as usize, (WINDOW_H / 2) as usize);
     // Edge-replicated copy, so every window is a plain slice.
@@ -27,11 +34,11 @@ pub fn census(img: &GrayImage) -> Vec<u64> {
         prow[rx..rx + w].copy_from_slice(src);
         prow[rx + w..].fill(src[w - 1]);
     }
-    let mut out = vec![0u64; w * h];
+    out.clear();
+    out.resize(w * h, 0);
     out.par_chunks_mut(w)
         .enumerate()
         .for_each(|(y, row)| census_row(&pad, pw, y, rx, ry, row));
-    out
 }
 
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
@@ -72,11 +79,17 @@ pub fn cost_row(left: &[u64], right: &[u64], d_count: usize, out: &mut [u8]) {
 
 /// The whole cost volume, `[y][x][d]`, rows in parallel.
 pub fn cost_volume(left: &[u64], right: &[u64], w: usize, d_count: usize) -> Vec<u8> {
-    let mut out = vec![0u8; left.len() * d_count];
+    let mut out = Vec::new();
+    cost_volume_into(left, right, w, d_count, &mut out);
+    out
+}
+
+/// [`cost_volume`] into a reused buffer (every element is overwritten).
+pub fn cost_volume_into(left: &[u64], right: &[u64], w: usize, d_count: usize, out: &mut Vec<u8>) {
+    out.resize(left.len() * d_count, 0);
     out.par_chunks_mut(w * d_count)
         .zip(left.par_chunks(w).zip(right.par_chunks(w)))
         .for_each(|(o, (l, r))| cost_row(l, r, d_count, o));
-    out
 }
 
 #[cfg(test)]

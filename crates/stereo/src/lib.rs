@@ -175,14 +175,7 @@ pub fn check_pair(left: &GrayImage, right: &GrayImage) -> Result<(), StereoError
     Ok(())
 }
 
-/// Dense disparity of the left view of a rectified pair (the right camera is displaced to the
-/// right, so a point at column x in the left image is at x − d in the right one).
-pub fn match_rectified(
-    left: &GrayImage,
-    right: &GrayImage,
-    cfg: &SgmConfig,
-) -> Result<StereoOutput, StereoError> {
-    check_pair(left, right)?;
+fn check_config(cfg: &SgmConfig) -> Result<(), StereoError> {
     if cfg.max_disparity < 2 || cfg.max_disparity > 1024 {
         return Err(StereoError::Config(format!(
             "max_disparity must be in 2..=1024, got {}",
@@ -195,52 +188,117 @@ pub fn match_rectified(
             cfg.p1, cfg.p2
         )));
     }
-    let (w, h) = (left.width() as usize, left.height() as usize);
-    let dc = cfg.max_disparity.min(w);
-    let t0 = Instant::now();
-    let (cl, cr) = rayon::join(|| census::census(left), || census::census(right));
-    let t1 = Instant::now();
-    let cost = census::cost_volume(&cl, &cr, w, dc);
-    let t2 = Instant::now();
-    let (f, b) = sgm::aggregate(
-        &cost,
-        sgm::Dims { w, h, d: dc },
-        sgm::Penalties {
+    Ok(())
+}
+
+/// Dense matching with its working memory kept between calls. The volumes (about 75 MB at
+/// 640x368x64) are allocated once: on these machines touching fresh memory costs more than the
+/// matching, so a flight loop keeps one `Matcher`.
+#[derive(Debug, Clone)]
+pub struct Matcher {
+    cfg: SgmConfig,
+    census_l: Vec<u64>,
+    census_r: Vec<u64>,
+    cost: Vec<u8>,
+    fwd: Vec<u16>,
+    bwd: Vec<u16>,
+    wta: post::Wta,
+}
+
+impl Matcher {
+    pub fn new(cfg: SgmConfig) -> Result<Self, StereoError> {
+        check_config(&cfg)?;
+        Ok(Self {
+            cfg,
+            census_l: Vec::new(),
+            census_r: Vec::new(),
+            cost: Vec::new(),
+            fwd: Vec::new(),
+            bwd: Vec::new(),
+            wta: post::Wta::default(),
+        })
+    }
+
+    pub fn config(&self) -> &SgmConfig {
+        &self.cfg
+    }
+
+    /// Dense disparity of the left view of a rectified pair (the right camera is displaced to
+    /// the right, so a point at column x in the left image is at x − d in the right one).
+    pub fn run(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+    ) -> Result<StereoOutput, StereoError> {
+        check_pair(left, right)?;
+        let cfg = self.cfg;
+        let (w, h) = (left.width() as usize, left.height() as usize);
+        let dc = cfg.max_disparity.min(w);
+        let t0 = Instant::now();
+        let (cl, cr) = (&mut self.census_l, &mut self.census_r);
+        rayon::join(
+            || census::census_into(left, cl),
+            || census::census_into(right, cr),
+        );
+        let t1 = Instant::now();
+        census::cost_volume_into(&self.census_l, &self.census_r, w, dc, &mut self.cost);
+        let t2 = Instant::now();
+        let dims = sgm::Dims { w, h, d: dc };
+        let pen = sgm::Penalties {
             p1: cfg.p1,
             p2: cfg.p2,
-        },
-    );
-    drop(cost);
-    let t3 = Instant::now();
-    let wta = post::winner_take_all(&f, &b, w, h, dc, cfg.uniqueness);
-    drop((f, b));
-    let t4 = Instant::now();
-    let mut disp = wta.left;
-    let occluded = post::left_right_check(&mut disp, &wta.right, w, cfg.lr_tolerance);
-    post::remove_speckles(&mut disp, w, h, cfg.speckle_size, cfg.speckle_diff);
-    let matched = disp.iter().filter(|d| !d.is_nan()).count();
-    let confidence: Vec<f32> = disp
-        .iter()
-        .zip(&wta.margin)
-        .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
-        .collect();
-    post::fill(&mut disp, &occluded, w, h);
-    if cfg.median {
-        disp = post::median3(&disp, w, h);
+        };
+        sgm::aggregate_into(&self.cost, dims, pen, &mut self.fwd, &mut self.bwd);
+        let t3 = Instant::now();
+        post::winner_take_all_into(
+            &self.fwd,
+            &self.bwd,
+            w,
+            h,
+            dc,
+            cfg.uniqueness,
+            &mut self.wta,
+        );
+        let t4 = Instant::now();
+        let mut disp = self.wta.left.clone();
+        let occluded = post::left_right_check(&mut disp, &self.wta.right, w, cfg.lr_tolerance);
+        post::remove_speckles(&mut disp, w, h, cfg.speckle_size, cfg.speckle_diff);
+        let matched = disp.iter().filter(|d| !d.is_nan()).count();
+        let confidence: Vec<f32> = disp
+            .iter()
+            .zip(&self.wta.margin)
+            .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
+            .collect();
+        post::fill(&mut disp, &occluded, w, h);
+        if cfg.median {
+            disp = post::median3(&disp, w, h);
+        }
+        let t5 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(StereoOutput {
+            disparity: DisparityMap::new(FrameSize::new(w as u32, h as u32), disp)
+                .expect("w*h values"),
+            confidence,
+            matched_fraction: matched as f32 / (w * h) as f32,
+            timings: Timings {
+                census_ms: ms(t0, t1),
+                cost_ms: ms(t1, t2),
+                aggregate_ms: ms(t2, t3),
+                wta_ms: ms(t3, t4),
+                post_ms: ms(t4, t5),
+                total_ms: ms(t0, t5),
+            },
+        })
     }
-    let t5 = Instant::now();
-    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-    Ok(StereoOutput {
-        disparity: DisparityMap::new(FrameSize::new(w as u32, h as u32), disp).expect("w*h values"),
-        confidence,
-        matched_fraction: matched as f32 / (w * h) as f32,
-        timings: Timings {
-            census_ms: ms(t0, t1),
-            cost_ms: ms(t1, t2),
-            aggregate_ms: ms(t2, t3),
-            wta_ms: ms(t3, t4),
-            post_ms: ms(t4, t5),
-            total_ms: ms(t0, t5),
-        },
-    })
+}
+
+/// One-off dense matching of a rectified pair (see [`Matcher::run`]; keep a [`Matcher`] when
+/// matching many pairs).
+pub fn match_rectified(
+    left: &GrayImage,
+    right: &GrayImage,
+    cfg: &SgmConfig,
+) -> Result<StereoOutput, StereoError> {
+    check_pair(left, right)?;
+    Matcher::new(*cfg)?.run(left, right)
 }

@@ -7,7 +7,8 @@ use rayon::prelude::*;
 /// Marks a pixel without an estimate.
 pub const NONE: f32 = f32::NAN;
 
-/// Result of winner-take-all on one row.
+/// Result of winner-take-all.
+#[derive(Debug, Clone, Default)]
 pub struct Wta {
     /// Left disparity (sub-pixel), NaN where rejected by uniqueness.
     pub left: Vec<f32>,
@@ -26,23 +27,38 @@ pub fn winner_take_all(
     dc: usize,
     uniqueness: f32,
 ) -> Wta {
-    let mut left = vec![NONE; w * h];
-    let mut right = vec![NONE; w * h];
-    let mut margin = vec![0.0f32; w * h];
-    left.par_chunks_mut(w)
-        .zip(right.par_chunks_mut(w))
-        .zip(margin.par_chunks_mut(w))
+    let mut out = Wta {
+        left: Vec::new(),
+        right: Vec::new(),
+        margin: Vec::new(),
+    };
+    winner_take_all_into(f, b, w, h, dc, uniqueness, &mut out);
+    out
+}
+
+/// [`winner_take_all`] into reused buffers.
+pub fn winner_take_all_into(
+    f: &[u16],
+    b: &[u16],
+    w: usize,
+    h: usize,
+    dc: usize,
+    uniqueness: f32,
+    out: &mut Wta,
+) {
+    for v in [&mut out.left, &mut out.right, &mut out.margin] {
+        v.resize(w * h, NONE);
+    }
+    out.left
+        .par_chunks_mut(w)
+        .zip(out.right.par_chunks_mut(w))
+        .zip(out.margin.par_chunks_mut(w))
         .enumerate()
         .for_each(|(y, ((lrow, rrow), mrow))| {
             let row = &f[y * w * dc..(y + 1) * w * dc];
             let brow = &b[y * w * dc..(y + 1) * w * dc];
             wta_row(row, brow, dc, uniqueness, (lrow, rrow, mrow));
         });
-    Wta {
-        left,
-        right,
-        margin,
-    }
 }
 
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
@@ -55,42 +71,42 @@ fn wta_row(
 ) {
     let (lrow, rrow, mrow) = out;
     let w = lrow.len();
+    lrow.fill(NONE);
+    // Right view, kept branch-free so it vectorises: best cost and disparity per column.
     let mut best_r = vec![u16::MAX; w];
+    let mut d_r = vec![u16::MAX; w];
     let mut s = vec![0u16; dc];
     for x in 0..w {
         let (fo, bo) = (&f[x * dc..(x + 1) * dc], &b[x * dc..(x + 1) * dc]);
         // A path cost is at most 62 + P2, so 8 paths stay below 8 * 4062 for P2 <= 4000.
         for d in 0..dc {
-            s[d] = fo[d].saturating_add(bo[d]);
+            s[d] = fo[d].wrapping_add(bo[d]);
         }
         // Only disparities that keep x - d inside the image.
         let valid = dc.min(x + 1);
         let sv = &s[..valid];
-        let (mut best, mut bd) = (u16::MAX, 0usize);
-        for (d, &v) in sv.iter().enumerate() {
-            if v < best {
-                best = v;
-                bd = d;
-            }
+        let best = sv.iter().copied().fold(u16::MAX, u16::min);
+        let bd = sv.iter().position(|&v| v == best).unwrap_or(0);
+        // Right view: pixel xr = x - d sees cost s(x, d); columns x, x-1, ... pair with
+        // d = 0, 1, ... (a reversed zip, which still vectorises).
+        let lo = x + 1 - valid;
+        let pairs = best_r[lo..=x]
+            .iter_mut()
+            .rev()
+            .zip(d_r[lo..=x].iter_mut().rev());
+        for ((bv, dv), (d, &v)) in pairs.zip(sv.iter().enumerate()) {
+            let better = v < *bv;
+            *bv = if better { v } else { *bv };
+            *dv = if better { d as u16 } else { *dv };
         }
-        // Right view: pixel xr = x - d sees cost s(x, d); keep the best d per xr.
-        for (d, &v) in sv.iter().enumerate() {
-            let xr = x - d;
-            if v < best_r[xr] {
-                best_r[xr] = v;
-                rrow[xr] = d as f32;
-            }
-        }
-        let lo = sv[..bd.saturating_sub(1)]
+        let lo_min = sv[..bd.saturating_sub(1)]
             .iter()
             .copied()
-            .min()
-            .unwrap_or(u16::MAX);
-        let hi = sv
+            .fold(u16::MAX, u16::min);
+        let hi_min = sv
             .get(bd + 2..)
-            .and_then(|r| r.iter().copied().min())
-            .unwrap_or(u16::MAX);
-        let second = lo.min(hi);
+            .map_or(u16::MAX, |r| r.iter().copied().fold(u16::MAX, u16::min));
+        let second = lo_min.min(hi_min);
         let m = second.saturating_sub(best) as f32 / best.max(1) as f32;
         mrow[x] = m;
         if m < uniqueness {
@@ -107,6 +123,9 @@ fn wta_row(
             }
         }
         lrow[x] = dsub;
+    }
+    for (r, &d) in rrow.iter_mut().zip(&d_r) {
+        *r = if d == u16::MAX { NONE } else { d as f32 };
     }
 }
 
@@ -191,6 +210,20 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         disp.fill(0.0);
         return;
     }
+    // Slot of every hole in the candidate table.
+    let mut slot = vec![u32::MAX; w * h];
+    let mut holes = Vec::new();
+    for (p, d) in disp.iter().enumerate() {
+        if d.is_nan() {
+            slot[p] = holes.len() as u32;
+            holes.push(p);
+        }
+    }
+    if holes.is_empty() {
+        return;
+    }
+    let mut cand = vec![[NONE; 8]; holes.len()];
+    // One sweep per direction; `carry[x]` is the last estimate met on the line through x.
     let dirs: [(isize, isize); 8] = [
         (1, 0),
         (-1, 0),
@@ -201,76 +234,116 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         (1, -1),
         (-1, 1),
     ];
-    // For each direction, the nearest valid value seen walking towards the pixel: one sweep.
-    let mut near = vec![[NONE; 8]; w * h];
+    let mut carry = vec![NONE; w];
+    let mut next = vec![NONE; w];
     for (k, &(dx, dy)) in dirs.iter().enumerate() {
-        // Visit pixels so that (x - dx, y - dy) comes before (x, y).
-        let ys: Vec<usize> = if dy >= 0 {
-            (0..h).collect()
-        } else {
-            (0..h).rev().collect()
-        };
-        let xs: Vec<usize> = if dx >= 0 {
-            (0..w).collect()
-        } else {
-            (0..w).rev().collect()
-        };
-        for &y in &ys {
-            for &x in &xs {
-                let p = y * w + x;
-                let (px, py) = (x as isize - dx, y as isize - dy);
-                let carried = if px >= 0 && py >= 0 && (px as usize) < w && (py as usize) < h {
-                    let q = py as usize * w + px as usize;
-                    if disp[q].is_nan() {
-                        near[q][k]
+        carry.fill(NONE);
+        for yi in 0..h {
+            let y = if dy >= 0 { yi } else { h - 1 - yi };
+            let row = &disp[y * w..(y + 1) * w];
+            if dy == 0 {
+                // Along the row itself.
+                let mut last = NONE;
+                for xi in 0..w {
+                    let x = if dx >= 0 { xi } else { w - 1 - xi };
+                    let s = slot[y * w + x];
+                    if s != u32::MAX {
+                        cand[s as usize][k] = last;
                     } else {
-                        disp[q]
+                        last = row[x];
                     }
+                }
+                continue;
+            }
+            // From the previous row (in sweep order), shifted by dx.
+            for x in 0..w {
+                let from = x as isize - dx;
+                let c = if (0..w as isize).contains(&from) {
+                    carry[from as usize]
                 } else {
                     NONE
                 };
-                near[p][k] = carried;
+                let s = slot[y * w + x];
+                if s != u32::MAX {
+                    cand[s as usize][k] = c;
+                    next[x] = c;
+                } else {
+                    next[x] = row[x];
+                }
             }
+            std::mem::swap(&mut carry, &mut next);
         }
     }
-    let filled: Vec<f32> = (0..w * h)
-        .into_par_iter()
-        .map(|p| {
-            if !disp[p].is_nan() {
-                return disp[p];
+    let values: Vec<f32> = holes
+        .par_iter()
+        .zip(cand.par_iter())
+        .map(|(&p, c)| {
+            let mut v = [0.0f32; 8];
+            let mut n = 0;
+            for &d in c {
+                if !d.is_nan() {
+                    v[n] = d;
+                    n += 1;
+                }
             }
-            let mut v: Vec<f32> = near[p].iter().copied().filter(|d| !d.is_nan()).collect();
-            if v.is_empty() {
+            if n == 0 {
                 return 0.0;
             }
-            v.sort_by(f32::total_cmp);
+            let v = &mut v[..n];
+            v.sort_unstable_by(f32::total_cmp);
             if occluded[p] {
-                v[1.min(v.len() - 1)]
+                v[1.min(n - 1)]
             } else {
-                v[v.len() / 2]
+                v[n / 2]
             }
         })
         .collect();
-    disp.copy_from_slice(&filled);
+    for (&p, v) in holes.iter().zip(values) {
+        disp[p] = v;
+    }
+}
+
+/// Median of 9 by the classic 19 compare-exchange network (Paeth), branch-free.
+#[inline(always)]
+fn median9(mut p: [f32; 9]) -> f32 {
+    let mut s = |i: usize, j: usize| {
+        let (a, b) = (p[i], p[j]);
+        p[i] = a.min(b);
+        p[j] = a.max(b);
+    };
+    s(1, 2);
+    s(4, 5);
+    s(7, 8);
+    s(0, 1);
+    s(3, 4);
+    s(6, 7);
+    s(1, 2);
+    s(4, 5);
+    s(7, 8);
+    s(0, 3);
+    s(5, 8);
+    s(4, 7);
+    s(3, 6);
+    s(1, 4);
+    s(2, 5);
+    s(4, 7);
+    s(4, 2);
+    s(6, 4);
+    s(4, 2);
+    p[4]
 }
 
 /// 3x3 median of a dense map (edges replicated).
 pub fn median3(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let rows = [y.saturating_sub(1), y, (y + 1).min(h - 1)].map(|r| &disp[r * w..(r + 1) * w]);
         for (x, o) in row.iter_mut().enumerate() {
-            let mut v = [0.0f32; 9];
-            let mut k = 0;
-            for dy in -1..=1isize {
-                for dx in -1..=1isize {
-                    let yy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-                    let xx = (x as isize + dx).clamp(0, w as isize - 1) as usize;
-                    v[k] = disp[yy * w + xx];
-                    k += 1;
-                }
-            }
-            v.sort_by(f32::total_cmp);
-            *o = v[4];
+            let (l, r) = (x.saturating_sub(1), (x + 1).min(w - 1));
+            *o = median9([
+                rows[0][l], rows[0][x], rows[0][r], rows[1][l], rows[1][x], rows[1][r], rows[2][l],
+                rows[2][x], rows[2][r],
+            ]);
         }
     });
     out
@@ -314,6 +387,21 @@ mod tests {
         fill(&mut d, &[false; 9], w, 3);
         // Candidates: 6, 4, 8, 2, 9, 1, 3, 7 -> sorted 1 2 3 4 6 7 8 9; index 4 -> 6.
         assert_eq!(d[4], 6.0);
+    }
+
+    #[test]
+    fn median_network_matches_sorting() {
+        let mut rng = 1u32;
+        for _ in 0..2000 {
+            let mut v = [0.0f32; 9];
+            for x in v.iter_mut() {
+                rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                *x = (rng >> 20) as f32 / 16.0;
+            }
+            let mut sorted = v;
+            sorted.sort_by(f32::total_cmp);
+            assert_eq!(median9(v), sorted[4], "{v:?}");
+        }
     }
 
     #[test]

@@ -47,22 +47,26 @@ pub struct Penalties {
 }
 
 /// Aggregates one pass (4 paths) and writes their sum to `out` (`[y][x][d]`, u16).
+///
+/// Row by row: the vertical and both diagonal paths of a row depend only on the previous row,
+/// so they run over the row in one sweep each; only the horizontal path runs pixel after
+/// pixel (right to left in the backward pass).
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
 pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u16]) {
-    let Dims { w, h, d: d_count } = dims;
+    let Dims { w, h, d: dc } = dims;
     let Penalties { p1, p2 } = pen;
-    let dp = d_count + 2;
+    let dp = dc + 2;
     let fresh = || {
         let mut v = vec![0u16; w * dp];
-        for x in 0..w {
-            v[x * dp] = BIG;
-            v[x * dp + dp - 1] = BIG;
+        for cell in v.chunks_exact_mut(dp) {
+            cell[0] = BIG;
+            cell[dp - 1] = BIG;
         }
         v
     };
-    // Path costs of the previous row (in scan order) and this row, per direction:
-    // vertical, diagonal from x-1, diagonal from x+1. Row "before the first" is all zeros,
-    // which makes the first pixel of every path L = C.
+    // Path costs of the previous row (in scan order) and of this row, per direction:
+    // vertical, diagonal from x - 1, diagonal from x + 1. The row "before the first" is all
+    // zeros, which makes the first pixel of every path L = C.
     let (mut pv, mut pa, mut pb) = (fresh(), fresh(), fresh());
     let (mut cv, mut ca, mut cb) = (fresh(), fresh(), fresh());
     let (mut pv_min, mut pa_min, mut pb_min) = (vec![0u16; w], vec![0u16; w], vec![0u16; w]);
@@ -70,50 +74,80 @@ pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u
     let mut zero = vec![0u16; dp];
     zero[0] = BIG;
     zero[dp - 1] = BIG;
-    let mut hz = zero.clone();
-    let mut hz_next = zero.clone();
+    let mut hz = fresh();
     for ys in 0..h {
         let y = if forward { ys } else { h - 1 - ys };
-        hz.copy_from_slice(&zero);
-        let mut hz_min = 0u16;
-        for xs in 0..w {
-            let x = if forward { xs } else { w - 1 - xs };
-            let c = &cost[(y * w + x) * d_count..(y * w + x + 1) * d_count];
-            // Horizontal path: the previous pixel in scan order.
-            let mh = step(c, &hz, hz_min, p1, p2, &mut hz_next);
-            std::mem::swap(&mut hz, &mut hz_next);
-            hz_min = mh;
-            // Vertical: same x, previous row.
-            cv_min[x] = step(
-                c,
-                &pv[x * dp..(x + 1) * dp],
-                pv_min[x],
-                p1,
-                p2,
-                &mut cv[x * dp..(x + 1) * dp],
-            );
-            // Diagonals: x - 1 and x + 1 of the previous row (zero outside the image).
-            let (a, am) = if x > 0 {
+        let crow = &cost[y * w * dc..(y + 1) * w * dc];
+        // Vertical.
+        for (((c, p), o), (pm, om)) in crow
+            .chunks_exact(dc)
+            .zip(pv.chunks_exact(dp))
+            .zip(cv.chunks_exact_mut(dp))
+            .zip(pv_min.iter().zip(cv_min.iter_mut()))
+        {
+            *om = step(c, p, *pm, p1, p2, o);
+        }
+        // Diagonal from x - 1 (zero before the first column).
+        for (x, ((c, o), om)) in crow
+            .chunks_exact(dc)
+            .zip(ca.chunks_exact_mut(dp))
+            .zip(ca_min.iter_mut())
+            .enumerate()
+        {
+            let (p, pm) = if x > 0 {
                 (&pa[(x - 1) * dp..x * dp], pa_min[x - 1])
             } else {
                 (&zero[..], 0)
             };
-            ca_min[x] = step(c, a, am, p1, p2, &mut ca[x * dp..(x + 1) * dp]);
-            let (b, bm) = if x + 1 < w {
+            *om = step(c, p, pm, p1, p2, o);
+        }
+        // Diagonal from x + 1 (zero after the last column).
+        for (x, ((c, o), om)) in crow
+            .chunks_exact(dc)
+            .zip(cb.chunks_exact_mut(dp))
+            .zip(cb_min.iter_mut())
+            .enumerate()
+        {
+            let (p, pm) = if x + 1 < w {
                 (&pb[(x + 1) * dp..(x + 2) * dp], pb_min[x + 1])
             } else {
                 (&zero[..], 0)
             };
-            cb_min[x] = step(c, b, bm, p1, p2, &mut cb[x * dp..(x + 1) * dp]);
-            let o = &mut out[(y * w + x) * d_count..(y * w + x + 1) * d_count];
-            let (h1, v1, a1, b1) = (
-                &hz[1..d_count + 1],
-                &cv[x * dp + 1..x * dp + 1 + d_count],
-                &ca[x * dp + 1..x * dp + 1 + d_count],
-                &cb[x * dp + 1..x * dp + 1 + d_count],
-            );
-            for d in 0..d_count {
-                o[d] = h1[d] + v1[d] + a1[d] + b1[d];
+            *om = step(c, p, pm, p1, p2, o);
+        }
+        // Horizontal, in scan order.
+        let mut prev_min = 0u16;
+        for xs in 0..w {
+            let x = if forward { xs } else { w - 1 - xs };
+            let c = &crow[x * dc..(x + 1) * dc];
+            let (before, here) = if forward {
+                let (a, b) = hz.split_at_mut(x * dp);
+                (
+                    if x > 0 { &a[(x - 1) * dp..] } else { &zero[..] },
+                    &mut b[..dp],
+                )
+            } else {
+                let (a, b) = hz.split_at_mut((x + 1) * dp);
+                (
+                    if x + 1 < w { &b[..dp] } else { &zero[..] },
+                    &mut a[x * dp..],
+                )
+            };
+            let pm = if xs == 0 { 0 } else { prev_min };
+            prev_min = step(c, before, pm, p1, p2, here);
+        }
+        // Sum of the four paths.
+        let orow = &mut out[y * w * dc..(y + 1) * w * dc];
+        for ((((o, hh), v), a), b) in orow
+            .chunks_exact_mut(dc)
+            .zip(hz.chunks_exact(dp))
+            .zip(cv.chunks_exact(dp))
+            .zip(ca.chunks_exact(dp))
+            .zip(cb.chunks_exact(dp))
+        {
+            let (hh, v, a, b) = (&hh[1..dc + 1], &v[1..dc + 1], &a[1..dc + 1], &b[1..dc + 1]);
+            for d in 0..dc {
+                o[d] = hh[d] + v[d] + a[d] + b[d];
             }
         }
         std::mem::swap(&mut pv, &mut cv);
@@ -127,13 +161,20 @@ pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u
 
 /// Both passes, on two threads: `(forward, backward)` sums of four paths each.
 pub fn aggregate(cost: &[u8], dims: Dims, pen: Penalties) -> (Vec<u16>, Vec<u16>) {
-    let mut f = vec![0u16; cost.len()];
-    let mut b = vec![0u16; cost.len()];
-    rayon::join(
-        || pass(cost, dims, pen, true, &mut f),
-        || pass(cost, dims, pen, false, &mut b),
-    );
+    let (mut f, mut b) = (Vec::new(), Vec::new());
+    aggregate_into(cost, dims, pen, &mut f, &mut b);
     (f, b)
+}
+
+/// [`aggregate`] into reused buffers (every element is overwritten). Reuse matters: a fresh
+/// 30 MB volume costs more in page faults than the aggregation itself.
+pub fn aggregate_into(cost: &[u8], dims: Dims, pen: Penalties, f: &mut Vec<u16>, b: &mut Vec<u16>) {
+    f.resize(cost.len(), 0);
+    b.resize(cost.len(), 0);
+    rayon::join(
+        || pass(cost, dims, pen, true, f),
+        || pass(cost, dims, pen, false, b),
+    );
 }
 
 #[cfg(test)]
