@@ -78,10 +78,20 @@ fn main() {
         };
     let mut rows = Vec::new();
     for scene in &scenes {
-        let cfg = SgmConfig {
+        let mut cfg = SgmConfig {
             max_disparity: scene.disparities(),
             ..SgmConfig::default()
         };
+        // Parameter studies: BENCH_SGM='{"p2_gamma": 16}' overrides defaults.
+        if let Ok(j) = std::env::var("BENCH_SGM") {
+            let mut v = serde_json::to_value(cfg).unwrap();
+            for (k, x) in
+                serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&j).unwrap()
+            {
+                v[k] = x;
+            }
+            cfg = serde_json::from_value(v).unwrap();
+        }
         // One matcher per scene, as a flight loop keeps one: a warm-up call, then timed runs.
         let mut matcher = Matcher::new(cfg).unwrap();
         let first_ms = matcher

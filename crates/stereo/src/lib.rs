@@ -27,6 +27,9 @@ pub struct SgmConfig {
     pub p1: u16,
     /// Penalty for a larger jump.
     pub p2: u16,
+    /// Edge-aware P2: across an intensity step ΔI the penalty is max(P1, P2·γ/(γ+|ΔI|));
+    /// 0 = constant P2.
+    pub p2_gamma: u16,
     /// Reject a match unless the best cost beats the best non-neighbouring disparity by this
     /// fraction.
     pub uniqueness: f32,
@@ -46,6 +49,7 @@ impl Default for SgmConfig {
             max_disparity: 64,
             p1: 10,
             p2: 120,
+            p2_gamma: 16,
             uniqueness: 0.05,
             lr_tolerance: 1.0,
             speckle_size: 100,
@@ -247,8 +251,16 @@ impl Matcher {
         let pen = sgm::Penalties {
             p1: cfg.p1,
             p2: cfg.p2,
+            p2_gamma: cfg.p2_gamma,
         };
-        sgm::aggregate_into(&self.cost, dims, pen, &mut self.fwd, &mut self.bwd);
+        sgm::aggregate_into(
+            &self.cost,
+            left.as_raw(),
+            dims,
+            pen,
+            &mut self.fwd,
+            &mut self.bwd,
+        );
         let t3 = Instant::now();
         post::winner_take_all_into(
             &self.fwd,

@@ -39,11 +39,25 @@ pub struct Dims {
     pub d: usize,
 }
 
-/// Smoothness penalties P1 (±1 px) and P2 (larger jumps).
+/// Smoothness penalties P1 (±1 px) and P2 (larger jumps). With `p2_gamma > 0`, P2 follows
+/// the image (Hirschmüller 2008, §3.3): across an intensity step |ΔI| the penalty is
+/// `max(P1, P2 · γ / (γ + |ΔI|))`, so depth may jump where the image has an edge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Penalties {
     pub p1: u16,
     pub p2: u16,
+    pub p2_gamma: u16,
+}
+
+impl Penalties {
+    #[inline(always)]
+    fn p2_between(&self, a: u8, b: u8) -> u16 {
+        if self.p2_gamma == 0 {
+            return self.p2;
+        }
+        let g = self.p2_gamma as u32;
+        ((self.p2 as u32 * g / (g + a.abs_diff(b) as u32)) as u16).max(self.p1)
+    }
 }
 
 /// Aggregates one pass (4 paths) and writes their sum to `out` (`[y][x][d]`, u16).
@@ -52,9 +66,9 @@ pub struct Penalties {
 /// so they run over the row in one sweep each; only the horizontal path runs pixel after
 /// pixel (right to left in the backward pass).
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
-pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u16]) {
+pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u16]) {
     let Dims { w, h, d: dc } = dims;
-    let Penalties { p1, p2 } = pen;
+    let p1 = pen.p1;
     let dp = dc + 2;
     let fresh = || {
         let mut v = vec![0u16; w * dp];
@@ -78,14 +92,25 @@ pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u
     for ys in 0..h {
         let y = if forward { ys } else { h - 1 - ys };
         let crow = &cost[y * w * dc..(y + 1) * w * dc];
+        let g = &guide[y * w..(y + 1) * w];
+        // The previous row in scan order (this row itself before the first).
+        let yp = if ys == 0 {
+            y
+        } else if forward {
+            y - 1
+        } else {
+            y + 1
+        };
+        let gp = &guide[yp * w..(yp + 1) * w];
         // Vertical.
-        for (((c, p), o), (pm, om)) in crow
+        for (x, (((c, p), o), (pm, om))) in crow
             .chunks_exact(dc)
             .zip(pv.chunks_exact(dp))
             .zip(cv.chunks_exact_mut(dp))
             .zip(pv_min.iter().zip(cv_min.iter_mut()))
+            .enumerate()
         {
-            *om = step(c, p, *pm, p1, p2, o);
+            *om = step(c, p, *pm, p1, pen.p2_between(g[x], gp[x]), o);
         }
         // Diagonal from x - 1 (zero before the first column).
         for (x, ((c, o), om)) in crow
@@ -99,7 +124,14 @@ pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u
             } else {
                 (&zero[..], 0)
             };
-            *om = step(c, p, pm, p1, p2, o);
+            *om = step(
+                c,
+                p,
+                pm,
+                p1,
+                pen.p2_between(g[x], gp[x.saturating_sub(1)]),
+                o,
+            );
         }
         // Diagonal from x + 1 (zero after the last column).
         for (x, ((c, o), om)) in crow
@@ -113,7 +145,14 @@ pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u
             } else {
                 (&zero[..], 0)
             };
-            *om = step(c, p, pm, p1, p2, o);
+            *om = step(
+                c,
+                p,
+                pm,
+                p1,
+                pen.p2_between(g[x], gp[(x + 1).min(w - 1)]),
+                o,
+            );
         }
         // Horizontal, in scan order.
         let mut prev_min = 0u16;
@@ -134,7 +173,14 @@ pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u
                 )
             };
             let pm = if xs == 0 { 0 } else { prev_min };
-            prev_min = step(c, before, pm, p1, p2, here);
+            let xp = if xs == 0 {
+                x
+            } else if forward {
+                x - 1
+            } else {
+                x + 1
+            };
+            prev_min = step(c, before, pm, p1, pen.p2_between(g[x], g[xp]), here);
         }
         // Sum of the four paths.
         let orow = &mut out[y * w * dc..(y + 1) * w * dc];
@@ -160,20 +206,27 @@ pub fn pass(cost: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u
 }
 
 /// Both passes, on two threads: `(forward, backward)` sums of four paths each.
-pub fn aggregate(cost: &[u8], dims: Dims, pen: Penalties) -> (Vec<u16>, Vec<u16>) {
+pub fn aggregate(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties) -> (Vec<u16>, Vec<u16>) {
     let (mut f, mut b) = (Vec::new(), Vec::new());
-    aggregate_into(cost, dims, pen, &mut f, &mut b);
+    aggregate_into(cost, guide, dims, pen, &mut f, &mut b);
     (f, b)
 }
 
 /// [`aggregate`] into reused buffers (every element is overwritten). Reuse matters: a fresh
 /// 30 MB volume costs more in page faults than the aggregation itself.
-pub fn aggregate_into(cost: &[u8], dims: Dims, pen: Penalties, f: &mut Vec<u16>, b: &mut Vec<u16>) {
+pub fn aggregate_into(
+    cost: &[u8],
+    guide: &[u8],
+    dims: Dims,
+    pen: Penalties,
+    f: &mut Vec<u16>,
+    b: &mut Vec<u16>,
+) {
     f.resize(cost.len(), 0);
     b.resize(cost.len(), 0);
     rayon::join(
-        || pass(cost, dims, pen, true, f),
-        || pass(cost, dims, pen, false, b),
+        || pass(cost, guide, dims, pen, true, f),
+        || pass(cost, guide, dims, pen, false, b),
     );
 }
 
@@ -201,8 +254,13 @@ mod tests {
         let cost = [3u8, 1, 4];
         let (f, b) = aggregate(
             &cost,
+            &[0],
             Dims { w: 1, h: 1, d: 3 },
-            Penalties { p1: 10, p2: 120 },
+            Penalties {
+                p1: 10,
+                p2: 120,
+                p2_gamma: 0,
+            },
         );
         assert_eq!(f, vec![12, 4, 16]);
         assert_eq!(b, f);
@@ -218,9 +276,28 @@ mod tests {
         let cost = [0u8, 5, 5, 0];
         let (f, _) = aggregate(
             &cost,
+            &[0, 0],
             Dims { w: 2, h: 1, d: 2 },
-            Penalties { p1: 1, p2: 10 },
+            Penalties {
+                p1: 1,
+                p2: 10,
+                p2_gamma: 0,
+            },
         );
         assert_eq!(&f[2..4], &[20, 1]);
+    }
+
+    #[test]
+    fn edge_aware_p2_by_hand() {
+        let pen = Penalties {
+            p1: 10,
+            p2: 120,
+            p2_gamma: 16,
+        };
+        // No step: full P2. A step of 16: 120 * 16 / 32 = 60. A huge step: floored at P1.
+        assert_eq!(pen.p2_between(100, 100), 120);
+        assert_eq!(pen.p2_between(100, 116), 60);
+        assert_eq!(pen.p2_between(0, 255), 10);
+        assert_eq!(Penalties { p2_gamma: 0, ..pen }.p2_between(0, 255), 120);
     }
 }
