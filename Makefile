@@ -36,6 +36,7 @@ bench:
 	python3 -c "import numpy" 2>/dev/null || python3 -m pip install --quiet numpy
 	python3 -c "import cv2" 2>/dev/null || python3 -m pip install --quiet opencv-python-headless
 	$(CARGO) bench -p deepfly-core --bench core --locked
+	$(CARGO) build --release -p deepfly-infer --bin dfinfer --locked
 	$(CARGO) bench -p deepfly-stereo --bench stereo --locked
 	@echo "bench: see target/bench/core.md and target/bench/stereo.md"
 

@@ -128,6 +128,7 @@ fn disparity(
                 "max_disparity": max_disparity,
                 "matched_fraction": out.matched_fraction,
                 "motion": estimate,
+                "peak_rss_mb": peak_rss_mb(),
                 "timings_ms": out.timings,
             })
         );
@@ -142,4 +143,12 @@ fn disparity(
         );
     }
     Ok(())
+}
+
+/// Peak resident memory of this process in MiB (Linux `VmHWM`), for the memory budget.
+pub fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
 }
