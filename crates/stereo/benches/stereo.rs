@@ -24,6 +24,9 @@ struct Row {
     deepfly_ms: f64,
     /// The first call, which also allocates (and page-faults) the working memory.
     deepfly_first_call_ms: f64,
+    /// With the slanted-plane refinement (`refine = true`).
+    refined: Scores,
+    refined_ms: f64,
     deepfly_stages_ms: Timings,
     opencv: Option<Scores>,
     opencv_filled: Option<Scores>,
@@ -107,6 +110,21 @@ fn main() {
             last = Some(o);
         }
         let o = last.unwrap();
+        // The optional refinement stage, measured beside the default so it can earn its place.
+        let mut refined = Matcher::new(SgmConfig {
+            refine: true,
+            ..cfg
+        })
+        .unwrap();
+        refined.run(&scene.left, &scene.right).unwrap();
+        let mut rtimes = Vec::new();
+        let mut rlast = None;
+        for _ in 0..runs {
+            let o = refined.run(&scene.left, &scene.right).unwrap();
+            rtimes.push(o.timings.total_ms);
+            rlast = Some(o);
+        }
+        let ro = rlast.unwrap();
         let p = peer.get(&scene.name);
         let peer_score = |suffix: &str| {
             p.and_then(|_| read_pfm(&peer_dir.join(format!("{}{suffix}.pfm", scene.name))).ok())
@@ -119,6 +137,8 @@ fn main() {
             deepfly: score(&o.disparity.data, &scene.gt, &scene.mask),
             deepfly_ms: median(times),
             deepfly_first_call_ms: first_ms,
+            refined: score(&ro.disparity.data, &scene.gt, &scene.mask),
+            refined_ms: median(rtimes),
             deepfly_stages_ms: o.timings,
             opencv: peer_score(""),
             opencv_filled: peer_score("_filled"),
@@ -135,13 +155,14 @@ fn main() {
     let mut md = String::from(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are medians; the ratio is deepfly / OpenCV (default threads).\n\n\
-         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | OpenCV bad-2 | filled bad-2 | density | deepfly ms | OpenCV ms | 1-thread ms | ratio |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+         Times are medians of kept-matcher runs; the ratio is deepfly / OpenCV (default threads). \
+         +refine = the optional slanted-plane stage.\n\n\
+         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | OpenCV ms | 1-thread ms | ratio |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in &rows {
         md.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {} | {} | {} | {:.1} | {} | {} | {} |\n",
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} |\n",
             r.scene,
             r.size,
             r.disparities,
@@ -149,21 +170,24 @@ fn main() {
             r.deepfly.bad2,
             r.deepfly.mae,
             r.deepfly.density,
+            r.refined.bad2,
             fmt(r.opencv.map(|s| s.bad2)),
             fmt(r.opencv_filled.map(|s| s.bad2)),
             fmt(r.opencv.map(|s| s.density)),
             r.deepfly_ms,
+            r.refined_ms,
             fmt(r.opencv_ms),
             fmt(r.opencv_1thread_ms),
             fmt(r.opencv_ms.map(|o| r.deepfly_ms / o)),
         ));
     }
     md.push_str(&format!(
-        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | | | | |\n\n",
+        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | {} | | | | | |\n\n",
         fmt(avg(&|r| Some(r.deepfly.bad1))),
         fmt(avg(&|r| Some(r.deepfly.bad2))),
         fmt(avg(&|r| Some(r.deepfly.mae))),
         fmt(avg(&|r| Some(r.deepfly.density))),
+        fmt(avg(&|r| Some(r.refined.bad2))),
         fmt(avg(&|r| r.opencv.map(|s| s.bad2))),
         fmt(avg(&|r| r.opencv_filled.map(|s| s.bad2))),
         fmt(avg(&|r| r.opencv.map(|s| s.density))),
@@ -171,13 +195,42 @@ fn main() {
     if let Some(r) = rows.iter().find(|r| r.scene == "motorcycle_640x368") {
         let t = r.deepfly_stages_ms;
         md.push_str(&format!(
-            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (census {:.1}, cost {:.1}, aggregation {:.1}, WTA {:.1}, post {:.1}); OpenCV {} ms, {} ms on one thread.\n",
-            r.deepfly_ms, t.census_ms, t.cost_ms, t.aggregate_ms, t.wta_ms, t.post_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms)
+            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (census {:.1}, cost {:.1}, aggregation {:.1}, WTA {:.1}, post {:.1}; first call {:.1}); OpenCV {} ms, {} ms on one thread.\n\n",
+            r.deepfly_ms, t.census_ms, t.cost_ms, t.aggregate_ms, t.wta_ms, t.post_ms, r.deepfly_first_call_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms)
         ));
     }
+    // Peak memory of one whole `dfinfer disparity` process at 640x368x64 (VmHWM), when the
+    // release binary exists (make bench builds it first).
+    let dfinfer = root.join("target/release/dfinfer");
+    let scene = shared.join("motorcycle_640x368");
+    let mem = std::process::Command::new(&dfinfer)
+        .args([
+            "disparity",
+            "--rectified",
+            "--json",
+            "--max-disparity",
+            "64",
+            "-o",
+        ])
+        .arg(out_dir.join("motorcycle_640x368.png"))
+        .arg(scene.join("left.png"))
+        .arg(scene.join("right.png"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .and_then(|o| serde_json::from_slice::<serde_json::Value>(&o.stdout).ok())
+        .and_then(|v| v["peak_rss_mb"].as_f64());
+    md.push_str(&format!(
+        "Peak memory of `dfinfer disparity` at 640x368x64 (whole process, VmHWM): {} MiB.\n",
+        mem.map_or(
+            "not measured (build target/release/dfinfer)".into(),
+            |m| format!("{m:.1}")
+        )
+    ));
+    let report = serde_json::json!({ "scenes": rows, "peak_rss_mb_640x368x64": mem });
     std::fs::write(
         out_dir.join("stereo.json"),
-        serde_json::to_string_pretty(&rows).unwrap(),
+        serde_json::to_string_pretty(&report).unwrap(),
     )
     .unwrap();
     std::fs::write(out_dir.join("stereo.md"), &md).unwrap();

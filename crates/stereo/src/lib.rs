@@ -9,6 +9,7 @@ pub mod census;
 pub mod eval;
 pub mod post;
 pub mod rectify;
+pub mod refine;
 pub mod sgm;
 
 use deepfly_core::FrameSize;
@@ -41,6 +42,10 @@ pub struct SgmConfig {
     pub speckle_diff: f32,
     /// Apply a 3x3 median after filling.
     pub median: bool,
+    /// Slanted-plane refinement over superpixels (module `refine`).
+    pub refine: bool,
+    /// Superpixel side for the refinement, pixels.
+    pub segment_px: u32,
 }
 
 impl Default for SgmConfig {
@@ -55,6 +60,8 @@ impl Default for SgmConfig {
             speckle_size: 100,
             speckle_diff: 1.0,
             median: true,
+            refine: false,
+            segment_px: 16,
         }
     }
 }
@@ -281,7 +288,21 @@ impl Matcher {
             .zip(&self.wta.margin)
             .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
             .collect();
+        let matched_mask: Vec<bool> = disp.iter().map(|d| !d.is_nan()).collect();
         post::fill(&mut disp, &occluded, w, h);
+        if cfg.refine {
+            let (labels, n) = refine::slic(left, cfg.segment_px, 10.0, 5);
+            refine::refine_with_planes(
+                &mut disp,
+                &matched_mask,
+                &labels,
+                n,
+                w,
+                (dc - 1) as f32,
+                30,
+                0.6,
+            );
+        }
         if cfg.median {
             disp = post::median3(&disp, w, h);
         }

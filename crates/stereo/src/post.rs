@@ -204,7 +204,9 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
 
 /// Fills every pixel without an estimate (Hirschmüller 2008, §3.5): the nearest estimates in 8
 /// directions are collected; occluded pixels take the second-lowest (background, but not a
-/// single outlier), other mismatches the median. A map with no estimate at all is filled with 0.
+/// single outlier), other mismatches the median. Pixels whose match would fall off the left
+/// edge of the right image continue the estimate to their right. A map with no estimate at
+/// all is filled with 0.
 pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
     if disp.iter().all(|d| d.is_nan()) {
         disp.fill(0.0);
@@ -278,6 +280,13 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         .par_iter()
         .zip(cand.par_iter())
         .map(|(&p, c)| {
+            // Near the left edge a surface whose disparity exceeds the column leaves the right
+            // image, so it could not be matched: continue the nearest estimate on its right
+            // (direction 1 sweeps right to left) rather than guess from the background.
+            let right = c[1];
+            if !right.is_nan() && right >= (p % w) as f32 {
+                return right;
+            }
             let mut v = [0.0f32; 8];
             let mut n = 0;
             for &d in c {
@@ -378,6 +387,15 @@ mod tests {
         // Candidates of pixel (1,1): right 5, left 20, down 20, up 20, down-right 5,
         // up-left 20, up-right 5, down-left 20 -> sorted [5, 5, 5, 20, ...]; second lowest 5.
         assert_eq!(d[6], 5.0);
+    }
+
+    #[test]
+    fn left_border_continues_from_the_right() {
+        // One row: columns 0-2 unmatched, then 6.0. Column 1 with disparity 6 would match
+        // column -5 of the right image: the hole takes 6, not a guess.
+        let mut d = vec![NONE, NONE, NONE, 6.0, 6.0, 6.0];
+        fill(&mut d, &[true; 6], 6, 1);
+        assert_eq!(d, vec![6.0; 6]);
     }
 
     #[test]
