@@ -298,3 +298,32 @@ fn translation_pair_to_disparity() {
         );
     }
 }
+
+/// A real, already rectified pair (../shared/stereo): the estimate must say "slid right, no
+/// rotation", in either frame order.
+#[test]
+fn real_rectified_pair_reads_as_a_pure_slide() {
+    use deepfly_stereo::eval::load_grey;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/stereo/motorcycle_640x368");
+    if !dir.exists() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "CI must have {}",
+            dir.display()
+        );
+        eprintln!("skipped: {} not found", dir.display());
+        return;
+    }
+    let (l, r) = (
+        load_grey(&dir.join("left.png")).unwrap(),
+        load_grey(&dir.join("right.png")).unwrap(),
+    );
+    let k = Intrinsics::BEBOP1;
+    let cfg = RectifyConfig::default();
+    let e = rectify(&l, &r, &k, &cfg).unwrap().estimate;
+    assert!(e.direction[0] > 0.98 && !e.second_is_left, "{e:?}");
+    assert!(e.rotation_deg < 0.5, "{e:?}");
+    let e = rectify(&r, &l, &k, &cfg).unwrap().estimate;
+    assert!(e.direction[0] < -0.98 && e.second_is_left, "{e:?}");
+}
