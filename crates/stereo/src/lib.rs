@@ -193,9 +193,9 @@ fn check_config(cfg: &SgmConfig) -> Result<(), StereoError> {
             cfg.max_disparity
         )));
     }
-    if cfg.p1 == 0 || cfg.p2 < cfg.p1 || cfg.p2 > 4000 {
+    if cfg.p1 == 0 || cfg.p2 < cfg.p1 || cfg.p2 > sgm::MAX_P2 {
         return Err(StereoError::Config(format!(
-            "need 0 < p1 <= p2 <= 4000, got p1 {} p2 {}",
+            "need 0 < p1 <= p2 <= 190 (path costs are u8), got p1 {} p2 {}",
             cfg.p1, cfg.p2
         )));
     }

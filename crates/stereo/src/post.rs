@@ -78,7 +78,7 @@ fn wta_row(
     let mut s = vec![0u16; dc];
     for x in 0..w {
         let (fo, bo) = (&f[x * dc..(x + 1) * dc], &b[x * dc..(x + 1) * dc]);
-        // A path cost is at most 62 + P2, so 8 paths stay below 8 * 4062 for P2 <= 4000.
+        // A path cost is at most 62 + P2 <= 252, so 8 paths stay below 2016.
         for d in 0..dc {
             s[d] = fo[d].wrapping_add(bo[d]);
         }

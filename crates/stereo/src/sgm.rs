@@ -5,30 +5,55 @@
 //! Two passes of four paths each: forward (rows top to bottom, left to right: paths from the
 //! left, top-left, top and top-right) and backward (the mirror image). Each pass keeps one row
 //! of path costs per direction, so memory is the cost volume plus one u16 volume per pass; the
-//! two passes run on two threads. Path costs stay below `MAX_COST + P2`, so u16 never
-//! overflows: the sum of 8 paths is at most 8 × (62 + P2).
+//! two passes run on two threads. A path cost never exceeds `MAX_COST + P2` = 62 + P2, so with
+//! P2 ≤ 190 path costs fit in u8 — 32 disparities per AVX2 instruction — and the sum of a
+//! pass's four paths in u16.
 
 use multiversion::multiversion;
 
-/// Sentinel beyond the disparity range: large, but `+ P1` must not overflow.
-const BIG: u16 = 0x3FFF;
+/// Largest P2 for which path costs fit in u8: 62 + 190 < 255.
+pub const MAX_P2: u16 = 190;
+
+/// Sentinel beyond the disparity range (additions saturate at it).
+const BIG: u8 = u8::MAX;
 
 /// One path step for one pixel: `prev` and `out` hold `d_count + 2` values with sentinels at
-/// both ends; returns `min_d out`.
+/// both ends; returns `min_d out`. `best - prev_min <= P2` and `c <= 62`, so `v` fits in u8.
 #[inline(always)]
-fn step(c: &[u8], prev: &[u16], prev_min: u16, p1: u16, p2: u16, out: &mut [u16]) -> u16 {
+fn step(c: &[u8], prev: &[u8], prev_min: u8, p1: u8, p2: u8, out: &mut [u8]) -> u8 {
     let n = c.len();
     let (lo, mid, hi) = (&prev[0..n], &prev[1..n + 1], &prev[2..n + 2]);
     let out = &mut out[1..n + 1];
-    let jump = prev_min + p2;
-    let mut m = u16::MAX;
+    let jump = prev_min.saturating_add(p2);
+    let mut m = u8::MAX;
     for d in 0..n {
-        let near = lo[d].min(hi[d]) + p1;
-        let v = c[d] as u16 + mid[d].min(near).min(jump) - prev_min;
+        let near = lo[d].min(hi[d]).saturating_add(p1);
+        let best = mid[d].min(near).min(jump);
+        let v = c[d] + (best - prev_min);
         out[d] = v;
         m = m.min(v);
     }
     m
+}
+
+/// One row of `o = h + v + a + b` (path rows padded to `dc + 2` per pixel), widened to u16.
+/// A function of its own so that the compiler knows the slices do not overlap, and so that it
+/// vectorises.
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn sum_row(o: &mut [u16], h: &[u8], v: &[u8], a: &[u8], b: &[u8], dc: usize) {
+    let dp = dc + 2;
+    for ((((o, h), v), a), b) in o
+        .chunks_exact_mut(dc)
+        .zip(h.chunks_exact(dp))
+        .zip(v.chunks_exact(dp))
+        .zip(a.chunks_exact(dp))
+        .zip(b.chunks_exact(dp))
+    {
+        let (h, v, a, b) = (&h[1..dc + 1], &v[1..dc + 1], &a[1..dc + 1], &b[1..dc + 1]);
+        for d in 0..dc {
+            o[d] = h[d] as u16 + v[d] as u16 + a[d] as u16 + b[d] as u16;
+        }
+    }
 }
 
 /// Width, height and number of disparities of a cost volume.
@@ -50,13 +75,14 @@ pub struct Penalties {
 }
 
 impl Penalties {
+    /// P2 between pixels of intensities `a` and `b` (P1 and P2 are at most [`MAX_P2`]).
     #[inline(always)]
-    fn p2_between(&self, a: u8, b: u8) -> u16 {
+    fn p2_between(&self, a: u8, b: u8) -> u8 {
         if self.p2_gamma == 0 {
-            return self.p2;
+            return self.p2 as u8;
         }
         let g = self.p2_gamma as u32;
-        ((self.p2 as u32 * g / (g + a.abs_diff(b) as u32)) as u16).max(self.p1)
+        ((self.p2 as u32 * g / (g + a.abs_diff(b) as u32)) as u16).max(self.p1) as u8
     }
 }
 
@@ -68,10 +94,13 @@ impl Penalties {
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
 pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u16]) {
     let Dims { w, h, d: dc } = dims;
-    let p1 = pen.p1;
+    let p1 = pen.p1 as u8;
+    // P2 by intensity step, looked up: a division per pixel and path costs more than the step.
+    let lut: [u8; 256] = std::array::from_fn(|d| pen.p2_between(0, d as u8));
+    let p2_of = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
     let dp = dc + 2;
     let fresh = || {
-        let mut v = vec![0u16; w * dp];
+        let mut v = vec![0u8; w * dp];
         for cell in v.chunks_exact_mut(dp) {
             cell[0] = BIG;
             cell[dp - 1] = BIG;
@@ -83,9 +112,9 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
     // zeros, which makes the first pixel of every path L = C.
     let (mut pv, mut pa, mut pb) = (fresh(), fresh(), fresh());
     let (mut cv, mut ca, mut cb) = (fresh(), fresh(), fresh());
-    let (mut pv_min, mut pa_min, mut pb_min) = (vec![0u16; w], vec![0u16; w], vec![0u16; w]);
-    let (mut cv_min, mut ca_min, mut cb_min) = (vec![0u16; w], vec![0u16; w], vec![0u16; w]);
-    let mut zero = vec![0u16; dp];
+    let (mut pv_min, mut pa_min, mut pb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
+    let (mut cv_min, mut ca_min, mut cb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
+    let mut zero = vec![0u8; dp];
     zero[0] = BIG;
     zero[dp - 1] = BIG;
     let mut hz = fresh();
@@ -110,7 +139,7 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
             .zip(pv_min.iter().zip(cv_min.iter_mut()))
             .enumerate()
         {
-            *om = step(c, p, *pm, p1, pen.p2_between(g[x], gp[x]), o);
+            *om = step(c, p, *pm, p1, p2_of(g[x], gp[x]), o);
         }
         // Diagonal from x - 1 (zero before the first column).
         for (x, ((c, o), om)) in crow
@@ -129,7 +158,7 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
                 p,
                 pm,
                 p1,
-                pen.p2_between(g[x], gp[x.saturating_sub(1)]),
+                p2_of(g[x], gp[x.saturating_sub(1)]),
                 o,
             );
         }
@@ -150,12 +179,12 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
                 p,
                 pm,
                 p1,
-                pen.p2_between(g[x], gp[(x + 1).min(w - 1)]),
+                p2_of(g[x], gp[(x + 1).min(w - 1)]),
                 o,
             );
         }
         // Horizontal, in scan order.
-        let mut prev_min = 0u16;
+        let mut prev_min = 0u8;
         for xs in 0..w {
             let x = if forward { xs } else { w - 1 - xs };
             let c = &crow[x * dc..(x + 1) * dc];
@@ -180,22 +209,10 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
             } else {
                 x + 1
             };
-            prev_min = step(c, before, pm, p1, pen.p2_between(g[x], g[xp]), here);
+            prev_min = step(c, before, pm, p1, p2_of(g[x], g[xp]), here);
         }
         // Sum of the four paths.
-        let orow = &mut out[y * w * dc..(y + 1) * w * dc];
-        for ((((o, hh), v), a), b) in orow
-            .chunks_exact_mut(dc)
-            .zip(hz.chunks_exact(dp))
-            .zip(cv.chunks_exact(dp))
-            .zip(ca.chunks_exact(dp))
-            .zip(cb.chunks_exact(dp))
-        {
-            let (hh, v, a, b) = (&hh[1..dc + 1], &v[1..dc + 1], &a[1..dc + 1], &b[1..dc + 1]);
-            for d in 0..dc {
-                o[d] = hh[d] + v[d] + a[d] + b[d];
-            }
-        }
+        sum_row(&mut out[y * w * dc..(y + 1) * w * dc], &hz, &cv, &ca, &cb, dc);
         std::mem::swap(&mut pv, &mut cv);
         std::mem::swap(&mut pa, &mut ca);
         std::mem::swap(&mut pb, &mut cb);
@@ -242,6 +259,7 @@ mod tests {
         // d2: min(30, min(0, BIG) + 5, 20) = 5       -> 3 + 5 = 8
         let prev = [BIG, 10, 0, 30, BIG];
         let mut out = [BIG, 0, 0, 0, BIG];
+        // (BIG saturates: BIG + P1 stays BIG.)
         let m = step(&[1, 2, 3], &prev, 0, 5, 20, &mut out);
         assert_eq!(out, [BIG, 6, 2, 8, BIG]);
         assert_eq!(m, 2);
