@@ -7,7 +7,21 @@ fn main() {
     let mut out = vec![0u16; cost.len()];
     for _ in 0..5 {
         let t = Instant::now();
-        pass(&cost, &guide, Dims { w, h, d }, Penalties { p1: 10, p2: 120, p2_gamma: 16 }, true, &mut out);
-        println!("one pass, one thread: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        pass(
+            &cost,
+            &guide,
+            Dims { w, h, d },
+            Penalties {
+                p1: 10,
+                p2: 120,
+                p2_gamma: 16,
+            },
+            true,
+            &mut out,
+        );
+        println!(
+            "one pass, one thread: {:.1} ms",
+            t.elapsed().as_secs_f64() * 1e3
+        );
     }
 }

@@ -93,6 +93,142 @@ impl Penalties {
 /// pixel (right to left in the backward pass).
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
 pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u16]) {
+    // Common disparity counts get a version whose sizes the compiler knows, so every step is
+    // a few vector instructions without bounds checks; others take the general loop.
+    match dims.d {
+        16 => pass_fixed::<16, 18>(cost, guide, dims, pen, forward, out),
+        32 => pass_fixed::<32, 34>(cost, guide, dims, pen, forward, out),
+        48 => pass_fixed::<48, 50>(cost, guide, dims, pen, forward, out),
+        64 => pass_fixed::<64, 66>(cost, guide, dims, pen, forward, out),
+        80 => pass_fixed::<80, 82>(cost, guide, dims, pen, forward, out),
+        96 => pass_fixed::<96, 98>(cost, guide, dims, pen, forward, out),
+        128 => pass_fixed::<128, 130>(cost, guide, dims, pen, forward, out),
+        _ => pass_any(cost, guide, dims, pen, forward, out),
+    }
+}
+
+/// One step with compile-time sizes: `P = D + 2` (sentinels at both ends of `prev`, `out`).
+#[inline(always)]
+fn step_fixed<const D: usize, const P: usize>(
+    c: &[u8; D],
+    prev: &[u8; P],
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8; P],
+) -> u8 {
+    const { assert!(P == D + 2) };
+    let jump = prev_min.saturating_add(p2);
+    let mut m = u8::MAX;
+    for d in 0..D {
+        let near = prev[d].min(prev[d + 2]).saturating_add(p1);
+        let best = prev[d + 1].min(near).min(jump);
+        let v = c[d] + (best - prev_min);
+        out[d + 1] = v;
+        m = m.min(v);
+    }
+    m
+}
+
+/// [`pass`] for `D` disparities known at compile time (`P = D + 2`).
+#[inline(always)]
+fn pass_fixed<const D: usize, const P: usize>(
+    cost: &[u8],
+    guide: &[u8],
+    dims: Dims,
+    pen: Penalties,
+    forward: bool,
+    out: &mut [u16],
+) {
+    let Dims { w, h, .. } = dims;
+    let p1 = pen.p1 as u8;
+    let lut: [u8; 256] = std::array::from_fn(|d| pen.p2_between(0, d as u8));
+    let p2_of = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
+    let mut empty = [0u8; P];
+    empty[0] = BIG;
+    empty[P - 1] = BIG;
+    let fresh = || vec![empty; w];
+    let (mut pv, mut pa, mut pb) = (fresh(), fresh(), fresh());
+    let (mut cv, mut ca, mut cb) = (fresh(), fresh(), fresh());
+    let (mut pv_min, mut pa_min, mut pb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
+    let (mut cv_min, mut ca_min, mut cb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
+    let mut hz = fresh();
+    for ys in 0..h {
+        let y = if forward { ys } else { h - 1 - ys };
+        let (crow, _) = cost[y * w * D..(y + 1) * w * D].as_chunks::<D>();
+        let g = &guide[y * w..(y + 1) * w];
+        let yp = if ys == 0 {
+            y
+        } else if forward {
+            y - 1
+        } else {
+            y + 1
+        };
+        let gp = &guide[yp * w..(yp + 1) * w];
+        for x in 0..w {
+            let c = &crow[x];
+            cv_min[x] = step_fixed(c, &pv[x], pv_min[x], p1, p2_of(g[x], gp[x]), &mut cv[x]);
+            let (pa_x, pam) = if x > 0 {
+                (&pa[x - 1], pa_min[x - 1])
+            } else {
+                (&empty, 0)
+            };
+            ca_min[x] = step_fixed(
+                c,
+                pa_x,
+                pam,
+                p1,
+                p2_of(g[x], gp[x.saturating_sub(1)]),
+                &mut ca[x],
+            );
+            let (pb_x, pbm) = if x + 1 < w {
+                (&pb[x + 1], pb_min[x + 1])
+            } else {
+                (&empty, 0)
+            };
+            cb_min[x] = step_fixed(
+                c,
+                pb_x,
+                pbm,
+                p1,
+                p2_of(g[x], gp[(x + 1).min(w - 1)]),
+                &mut cb[x],
+            );
+        }
+        let mut prev_min = 0u8;
+        for xs in 0..w {
+            let x = if forward { xs } else { w - 1 - xs };
+            let pm = if xs == 0 { 0 } else { prev_min };
+            let xp = if xs == 0 {
+                x
+            } else if forward {
+                x - 1
+            } else {
+                x + 1
+            };
+            let before = if xs == 0 { empty } else { hz[xp] };
+            prev_min = step_fixed(&crow[x], &before, pm, p1, p2_of(g[x], g[xp]), &mut hz[x]);
+        }
+        sum_row(
+            &mut out[y * w * D..(y + 1) * w * D],
+            hz.as_flattened(),
+            cv.as_flattened(),
+            ca.as_flattened(),
+            cb.as_flattened(),
+            D,
+        );
+        std::mem::swap(&mut pv, &mut cv);
+        std::mem::swap(&mut pa, &mut ca);
+        std::mem::swap(&mut pb, &mut cb);
+        std::mem::swap(&mut pv_min, &mut cv_min);
+        std::mem::swap(&mut pa_min, &mut ca_min);
+        std::mem::swap(&mut pb_min, &mut cb_min);
+    }
+}
+
+/// [`pass`] for any number of disparities.
+#[inline(always)]
+fn pass_any(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool, out: &mut [u16]) {
     let Dims { w, h, d: dc } = dims;
     let p1 = pen.p1 as u8;
     // P2 by intensity step, looked up: a division per pixel and path costs more than the step.
@@ -153,14 +289,7 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
             } else {
                 (&zero[..], 0)
             };
-            *om = step(
-                c,
-                p,
-                pm,
-                p1,
-                p2_of(g[x], gp[x.saturating_sub(1)]),
-                o,
-            );
+            *om = step(c, p, pm, p1, p2_of(g[x], gp[x.saturating_sub(1)]), o);
         }
         // Diagonal from x + 1 (zero after the last column).
         for (x, ((c, o), om)) in crow
@@ -174,14 +303,7 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
             } else {
                 (&zero[..], 0)
             };
-            *om = step(
-                c,
-                p,
-                pm,
-                p1,
-                p2_of(g[x], gp[(x + 1).min(w - 1)]),
-                o,
-            );
+            *om = step(c, p, pm, p1, p2_of(g[x], gp[(x + 1).min(w - 1)]), o);
         }
         // Horizontal, in scan order.
         let mut prev_min = 0u8;
@@ -212,7 +334,14 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
             prev_min = step(c, before, pm, p1, p2_of(g[x], g[xp]), here);
         }
         // Sum of the four paths.
-        sum_row(&mut out[y * w * dc..(y + 1) * w * dc], &hz, &cv, &ca, &cb, dc);
+        sum_row(
+            &mut out[y * w * dc..(y + 1) * w * dc],
+            &hz,
+            &cv,
+            &ca,
+            &cb,
+            dc,
+        );
         std::mem::swap(&mut pv, &mut cv);
         std::mem::swap(&mut pa, &mut ca);
         std::mem::swap(&mut pb, &mut cb);
