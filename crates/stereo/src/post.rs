@@ -69,44 +69,112 @@ fn wta_row(
     uniqueness: f32,
     out: (&mut [f32], &mut [f32], &mut [f32]),
 ) {
+    // Common disparity counts get a version with compile-time sizes (see sgm::pass).
+    match dc {
+        16 => wta_row_impl::<16>(f, b, dc, uniqueness, out),
+        32 => wta_row_impl::<32>(f, b, dc, uniqueness, out),
+        48 => wta_row_impl::<48>(f, b, dc, uniqueness, out),
+        64 => wta_row_impl::<64>(f, b, dc, uniqueness, out),
+        80 => wta_row_impl::<80>(f, b, dc, uniqueness, out),
+        96 => wta_row_impl::<96>(f, b, dc, uniqueness, out),
+        128 => wta_row_impl::<128>(f, b, dc, uniqueness, out),
+        _ => wta_row_impl::<0>(f, b, dc, uniqueness, out),
+    }
+}
+
+/// Best cost, its disparity, and the best cost away from it (|d - best| > 1) over `D`
+/// disparities, updating the right view's window; all branch-free so it vectorises. The
+/// argmin packs cost and disparity into one key (cost < 2^11, d < 2^8): the lowest key is the
+/// lowest cost at the lowest disparity, as a first-minimum scan.
+#[inline(always)]
+fn wta_fixed<const D: usize>(
+    f: &[u16; D],
+    b: &[u16; D],
+    best_r: &mut [u16; D],
+    d_r: &mut [u16; D],
+    s: &mut [u16; D],
+) -> (u16, usize, u16) {
+    let mut key = u32::MAX;
+    for d in 0..D {
+        let v = f[d].wrapping_add(b[d]);
+        s[d] = v;
+        key = key.min(((v as u32) << 8) | d as u32);
+    }
+    let (best, bd) = ((key >> 8) as u16, (key & 0xFF) as usize);
+    // Right view: window slot j is column x - (D - 1 - j), i.e. disparity d = D - 1 - j.
+    for j in 0..D {
+        let d = D - 1 - j;
+        let v = s[d];
+        let better = v < best_r[j];
+        best_r[j] = if better { v } else { best_r[j] };
+        d_r[j] = if better { d as u16 } else { d_r[j] };
+    }
+    let mut second = u16::MAX;
+    for (d, &v) in s.iter().enumerate() {
+        let far = d + 1 < bd || d > bd + 1;
+        second = second.min(if far { v } else { u16::MAX });
+    }
+    (best, bd, second)
+}
+
+#[inline(always)]
+fn wta_row_impl<const D: usize>(
+    f: &[u16],
+    b: &[u16],
+    dc: usize,
+    uniqueness: f32,
+    out: (&mut [f32], &mut [f32], &mut [f32]),
+) {
     let (lrow, rrow, mrow) = out;
     let w = lrow.len();
     lrow.fill(NONE);
-    // Right view, kept branch-free so it vectorises: best cost and disparity per column.
+    // Right view: best cost and disparity per column.
     let mut best_r = vec![u16::MAX; w];
     let mut d_r = vec![u16::MAX; w];
     let mut s = vec![0u16; dc];
+    let mut sf = [0u16; D];
     for x in 0..w {
         let (fo, bo) = (&f[x * dc..(x + 1) * dc], &b[x * dc..(x + 1) * dc]);
-        // A path cost is at most 62 + P2 <= 252, so 8 paths stay below 2016.
-        for d in 0..dc {
-            s[d] = fo[d].wrapping_add(bo[d]);
-        }
         // Only disparities that keep x - d inside the image.
         let valid = dc.min(x + 1);
-        let sv = &s[..valid];
-        let best = sv.iter().copied().fold(u16::MAX, u16::min);
-        let bd = sv.iter().position(|&v| v == best).unwrap_or(0);
-        // Right view: pixel xr = x - d sees cost s(x, d); columns x, x-1, ... pair with
-        // d = 0, 1, ... (a reversed zip, which still vectorises).
-        let lo = x + 1 - valid;
-        let pairs = best_r[lo..=x]
-            .iter_mut()
-            .rev()
-            .zip(d_r[lo..=x].iter_mut().rev());
-        for ((bv, dv), (d, &v)) in pairs.zip(sv.iter().enumerate()) {
-            let better = v < *bv;
-            *bv = if better { v } else { *bv };
-            *dv = if better { d as u16 } else { *dv };
-        }
-        let lo_min = sv[..bd.saturating_sub(1)]
-            .iter()
-            .copied()
-            .fold(u16::MAX, u16::min);
-        let hi_min = sv
-            .get(bd + 2..)
-            .map_or(u16::MAX, |r| r.iter().copied().fold(u16::MAX, u16::min));
-        let second = lo_min.min(hi_min);
+        let (best, bd, second, sv): (u16, usize, u16, &[u16]) = if D > 0 && valid == D {
+            let lo = x + 1 - D;
+            let (best, bd, second) = wta_fixed::<D>(
+                fo.try_into().expect("D values"),
+                bo.try_into().expect("D values"),
+                (&mut best_r[lo..=x]).try_into().expect("D values"),
+                (&mut d_r[lo..=x]).try_into().expect("D values"),
+                &mut sf,
+            );
+            (best, bd, second, &sf[..])
+        } else {
+            // A path cost is at most 62 + P2 <= 252, so 8 paths stay below 2016.
+            for d in 0..dc {
+                s[d] = fo[d].wrapping_add(bo[d]);
+            }
+            let sv = &s[..valid];
+            let best = sv.iter().copied().fold(u16::MAX, u16::min);
+            let bd = sv.iter().position(|&v| v == best).unwrap_or(0);
+            // Right view: pixel xr = x - d sees cost s(x, d).
+            let lo = x + 1 - valid;
+            let pairs = best_r[lo..=x]
+                .iter_mut()
+                .rev()
+                .zip(d_r[lo..=x].iter_mut().rev());
+            for ((bv, dv), (d, &v)) in pairs.zip(sv.iter().enumerate()) {
+                let better = v < *bv;
+                *bv = if better { v } else { *bv };
+                *dv = if better { d as u16 } else { *dv };
+            }
+            let lo_min = sv[..bd.saturating_sub(1)]
+                .iter()
+                .copied()
+                .fold(u16::MAX, u16::min);
+            let hi_min = sv
+                .get(bd + 2..)
+                .map_or(u16::MAX, |r| r.iter().copied().fold(u16::MAX, u16::min));
+            (best, bd, lo_min.min(hi_min), sv)
+        };
         let m = second.saturating_sub(best) as f32 / best.max(1) as f32;
         mrow[x] = m;
         if m < uniqueness {
@@ -405,6 +473,34 @@ mod tests {
         fill(&mut d, &[false; 9], w, 3);
         // Candidates: 6, 4, 8, 2, 9, 1, 3, 7 -> sorted 1 2 3 4 6 7 8 9; index 4 -> 6.
         assert_eq!(d[4], 6.0);
+    }
+
+    #[test]
+    fn fixed_size_wta_equals_the_general_one() {
+        // Random aggregated costs for a 100-pixel row, 64 disparities, with ties.
+        let (w, dc) = (100usize, 64usize);
+        let mut rng = 7u32;
+        let mut vol = || {
+            (0..w * dc)
+                .map(|_| {
+                    rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                    ((rng >> 16) % 300) as u16
+                })
+                .collect::<Vec<u16>>()
+        };
+        let (f, b) = (vol(), vol());
+        let run = |fixed: bool| {
+            let (mut l, mut r, mut m) = (vec![0.0f32; w], vec![0.0f32; w], vec![0.0f32; w]);
+            if fixed {
+                wta_row_impl::<64>(&f, &b, dc, 0.05, (&mut l, &mut r, &mut m));
+            } else {
+                wta_row_impl::<0>(&f, &b, dc, 0.05, (&mut l, &mut r, &mut m));
+            }
+            (l, r, m)
+        };
+        let (a, g) = (run(true), run(false));
+        let same = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| p == q || (p.is_nan() && q.is_nan()));
+        assert!(same(&a.0, &g.0) && same(&a.1, &g.1) && same(&a.2, &g.2));
     }
 
     #[test]
