@@ -41,22 +41,33 @@ pub fn census_into(img: &GrayImage, out: &mut Vec<u64>) {
         .for_each(|(y, row)| census_row(&pad, pw, y, rx, ry, row));
 }
 
+/// One row of census descriptors, built a byte (8 comparisons) at a time over the whole row —
+/// u8 comparisons vectorise 32 to an AVX2 register — and then put together into u64s.
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
 fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [u64]) {
     let w = row.len();
     let centre = &pad[(y + ry) * pw + rx..][..w];
-    let mut k = 0;
+    // The 62 neighbour offsets in bit order (the centre and its right neighbour left out).
+    let mut offsets = Vec::with_capacity(64);
     for dy in 0..2 * ry + 1 {
         for dx in 0..2 * rx + 1 {
-            // Skip the centre and its right neighbour: 63 - 1 = 62 bits.
-            if dy == ry && (dx == rx || dx == rx + 1) {
-                continue;
+            if !(dy == ry && (dx == rx || dx == rx + 1)) {
+                offsets.push((y + dy) * pw + dx);
             }
-            let nb = &pad[(y + dy) * pw + dx..][..w];
+        }
+    }
+    let mut bytes = vec![0u8; w];
+    row.fill(0);
+    for (byte_index, group) in offsets.chunks(8).enumerate() {
+        bytes.fill(0);
+        for (bit, &off) in group.iter().enumerate() {
+            let nb = &pad[off..][..w];
             for x in 0..w {
-                row[x] |= ((nb[x] < centre[x]) as u64) << k;
+                bytes[x] |= ((nb[x] < centre[x]) as u8) << bit;
             }
-            k += 1;
+        }
+        for x in 0..w {
+            row[x] |= (bytes[x] as u64) << (8 * byte_index);
         }
     }
 }
@@ -65,10 +76,37 @@ fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [
 /// `MAX_COST` where `x - d` falls outside the image.
 #[multiversion(targets("x86_64+avx2+popcnt", "x86_64+sse4.2+popcnt", "aarch64+neon"))]
 pub fn cost_row(left: &[u64], right: &[u64], d_count: usize, out: &mut [u8]) {
+    match d_count {
+        16 => cost_row_impl::<16>(left, right, d_count, out),
+        32 => cost_row_impl::<32>(left, right, d_count, out),
+        48 => cost_row_impl::<48>(left, right, d_count, out),
+        64 => cost_row_impl::<64>(left, right, d_count, out),
+        80 => cost_row_impl::<80>(left, right, d_count, out),
+        96 => cost_row_impl::<96>(left, right, d_count, out),
+        128 => cost_row_impl::<128>(left, right, d_count, out),
+        _ => cost_row_impl::<0>(left, right, d_count, out),
+    }
+}
+
+#[inline(always)]
+fn cost_row_impl<const D: usize>(left: &[u64], right: &[u64], d_count: usize, out: &mut [u8]) {
     let w = left.len();
+    let mut fwd = [0u8; D];
     for x in 0..w {
         let cell = &mut out[x * d_count..(x + 1) * d_count];
         let l = left[x];
+        if D > 0 && x + 1 >= D {
+            // Full window right[x - D + 1 ..= x]: count forward, then store reversed
+            // (cell[d] pairs with right[x - d]).
+            let win: &[u64; D] = right[x + 1 - D..=x].try_into().expect("D values");
+            for j in 0..D {
+                fwd[j] = (l ^ win[j]).count_ones() as u8;
+            }
+            for d in 0..D {
+                cell[d] = fwd[D - 1 - d];
+            }
+            continue;
+        }
         let valid = d_count.min(x + 1);
         for (d, c) in cell[..valid].iter_mut().enumerate() {
             *c = (l ^ right[x - d]).count_ones() as u8;
@@ -108,6 +146,24 @@ mod tests {
         // The same pattern darker everywhere (gain change) keeps the descriptor.
         let dark = GrayImage::from_fn(9, 7, |x, y| image::Luma([img.get_pixel(x, y).0[0] / 2]));
         assert_eq!(census(&dark)[3 * 9 + 4], 1);
+    }
+
+    #[test]
+    fn fixed_size_cost_rows_equal_the_general_one() {
+        let mut rng = 3u64;
+        let mut v = || {
+            (0..90)
+                .map(|_| {
+                    rng = rng.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+                    rng >> 2
+                })
+                .collect::<Vec<u64>>()
+        };
+        let (l, r) = (v(), v());
+        let (mut a, mut b) = (vec![0u8; 90 * 16], vec![0u8; 90 * 16]);
+        cost_row_impl::<16>(&l, &r, 16, &mut a);
+        cost_row_impl::<0>(&l, &r, 16, &mut b);
+        assert_eq!(a, b);
     }
 
     #[test]

@@ -87,7 +87,7 @@ fn wta_row(
 /// argmin packs cost and disparity into one key (cost < 2^11, d < 2^8): the lowest key is the
 /// lowest cost at the lowest disparity, as a first-minimum scan.
 #[inline(always)]
-fn wta_fixed<const D: usize>(
+fn wta_fixed_body<const D: usize>(
     f: &[u16; D],
     b: &[u16; D],
     best_r: &mut [u16; D],
@@ -95,26 +95,88 @@ fn wta_fixed<const D: usize>(
     s: &mut [u16; D],
 ) -> (u16, usize, u16) {
     let mut key = u32::MAX;
+    // The sums, also stored reversed so the right-view update below runs forward.
     for d in 0..D {
         let v = f[d].wrapping_add(b[d]);
         s[d] = v;
         key = key.min(((v as u32) << 8) | d as u32);
     }
+    // (A separate loop: fused with the one above, none of it vectorises.)
+    let mut rev = [0u16; D];
+    for d in 0..D {
+        rev[D - 1 - d] = s[d];
+    }
     let (best, bd) = ((key >> 8) as u16, (key & 0xFF) as usize);
     // Right view: window slot j is column x - (D - 1 - j), i.e. disparity d = D - 1 - j.
     for j in 0..D {
-        let d = D - 1 - j;
-        let v = s[d];
+        let v = rev[j];
         let better = v < best_r[j];
         best_r[j] = if better { v } else { best_r[j] };
-        d_r[j] = if better { d as u16 } else { d_r[j] };
+        d_r[j] = if better { (D - 1 - j) as u16 } else { d_r[j] };
     }
-    let mut second = u16::MAX;
-    for (d, &v) in s.iter().enumerate() {
-        let far = d + 1 < bd || d > bd + 1;
-        second = second.min(if far { v } else { u16::MAX });
-    }
+    // Second best away from the best: mask its neighbourhood, then one vector min.
+    let mut masked = *s;
+    masked[bd.saturating_sub(1)..(bd + 2).min(D)].fill(u16::MAX);
+    let second = masked.iter().copied().fold(u16::MAX, u16::min);
     (best, bd, second)
+}
+
+type WtaOut = (u16, usize, u16);
+
+// The kernel as functions of their own (array arguments known not to overlap) compiled for
+// AVX2 or for the baseline, chosen once per row: multiversion's clone of a const-generic
+// function does not vectorise these loops.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline(never)]
+unsafe fn wta_fixed_avx2<const D: usize>(
+    f: &[u16; D],
+    b: &[u16; D],
+    best_r: &mut [u16; D],
+    d_r: &mut [u16; D],
+    s: &mut [u16; D],
+) -> WtaOut {
+    wta_fixed_body::<D>(f, b, best_r, d_r, s)
+}
+
+#[inline(never)]
+fn wta_fixed_plain<const D: usize>(
+    f: &[u16; D],
+    b: &[u16; D],
+    best_r: &mut [u16; D],
+    d_r: &mut [u16; D],
+    s: &mut [u16; D],
+) -> WtaOut {
+    wta_fixed_body::<D>(f, b, best_r, d_r, s)
+}
+
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[inline(always)]
+fn wta_fixed<const D: usize>(
+    avx2: bool,
+    f: &[u16; D],
+    b: &[u16; D],
+    best_r: &mut [u16; D],
+    d_r: &mut [u16; D],
+    s: &mut [u16; D],
+) -> WtaOut {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: only called when the CPU reports AVX2.
+        return unsafe { wta_fixed_avx2::<D>(f, b, best_r, d_r, s) };
+    }
+    let _ = avx2;
+    wta_fixed_plain::<D>(f, b, best_r, d_r, s)
 }
 
 #[inline(always)]
@@ -133,6 +195,7 @@ fn wta_row_impl<const D: usize>(
     let mut d_r = vec![u16::MAX; w];
     let mut s = vec![0u16; dc];
     let mut sf = [0u16; D];
+    let avx2 = has_avx2();
     for x in 0..w {
         let (fo, bo) = (&f[x * dc..(x + 1) * dc], &b[x * dc..(x + 1) * dc]);
         // Only disparities that keep x - d inside the image.
@@ -140,6 +203,7 @@ fn wta_row_impl<const D: usize>(
         let (best, bd, second, sv): (u16, usize, u16, &[u16]) = if D > 0 && valid == D {
             let lo = x + 1 - D;
             let (best, bd, second) = wta_fixed::<D>(
+                avx2,
                 fo.try_into().expect("D values"),
                 bo.try_into().expect("D values"),
                 (&mut best_r[lo..=x]).try_into().expect("D values"),
@@ -499,7 +563,11 @@ mod tests {
             (l, r, m)
         };
         let (a, g) = (run(true), run(false));
-        let same = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| p == q || (p.is_nan() && q.is_nan()));
+        let same = |x: &[f32], y: &[f32]| {
+            x.iter()
+                .zip(y)
+                .all(|(p, q)| p == q || (p.is_nan() && q.is_nan()))
+        };
         assert!(same(&a.0, &g.0) && same(&a.1, &g.1) && same(&a.2, &g.2));
     }
 
