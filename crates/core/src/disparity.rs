@@ -418,17 +418,10 @@ mod tests {
 
     #[test]
     fn reads_the_shared_ground_truth() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/stereo/cones/gt_disp.pfm");
-        let Ok(m) = read_pfm(&path) else {
-            assert!(
-                std::env::var("CI").as_deref() != Ok("true"),
-                "CI must have {}",
-                path.display()
-            );
-            eprintln!("skipped: {} not found", path.display());
+        let Some(path) = crate::shared::locate("stereo/cones/gt_disp.pfm") else {
             return;
         };
+        let m = read_pfm(&path).unwrap();
         // meta.json: 450x375, disparities 5.5..55 where known.
         assert_eq!(m.size, FrameSize::new(450, 375));
         let known: Vec<f32> = m.data.iter().copied().filter(|v| v.is_finite()).collect();

@@ -9,7 +9,8 @@
 //! - [`convert`]: COCO / YOLO / Pascal VOC import and export;
 //! - [`config`]: TOML config files with precise errors;
 //! - [`atomic`]: atomic writes;
-//! - [`draw`]: maps with boxes and waypoints as pictures.
+//! - [`draw`]: maps with boxes and waypoints as pictures;
+//! - [`shared`]: the workplace's shared data, for tests and benchmarks.
 
 pub mod atomic;
 pub mod augment;
@@ -19,6 +20,7 @@ pub mod convert;
 pub mod dataset;
 pub mod disparity;
 pub mod draw;
+pub mod shared;
 pub mod target;
 pub mod waypoint;
 

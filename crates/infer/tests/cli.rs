@@ -1,7 +1,6 @@
 //! dfinfer disparity, as a user runs it.
 
 use deepfly_core::disparity::read_pfm;
-use std::path::Path;
 use std::process::{Command, Output};
 
 fn dfinfer(args: &[&str]) -> Output {
@@ -21,17 +20,9 @@ fn text(o: &Output) -> String {
 
 #[test]
 fn disparity_of_a_rectified_scene() {
-    let scene =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/stereo/motorcycle_640x368");
-    if !scene.exists() {
-        assert!(
-            std::env::var("CI").as_deref() != Ok("true"),
-            "CI must have {}",
-            scene.display()
-        );
-        eprintln!("skipped: {} not found", scene.display());
+    let Some(scene) = deepfly_core::shared::locate("stereo/motorcycle_640x368") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let (map, raw) = (dir.path().join("map.png"), dir.path().join("d.pfm"));
     let (l, r) = (scene.join("left.png"), scene.join("right.png"));

@@ -304,17 +304,9 @@ fn translation_pair_to_disparity() {
 #[test]
 fn real_rectified_pair_reads_as_a_pure_slide() {
     use deepfly_stereo::eval::load_grey;
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/stereo/motorcycle_640x368");
-    if !dir.exists() {
-        assert!(
-            std::env::var("CI").as_deref() != Ok("true"),
-            "CI must have {}",
-            dir.display()
-        );
-        eprintln!("skipped: {} not found", dir.display());
+    let Some(dir) = deepfly_core::shared::locate("stereo/motorcycle_640x368") else {
         return;
-    }
+    };
     let (l, r) = (
         load_grey(&dir.join("left.png")).unwrap(),
         load_grey(&dir.join("right.png")).unwrap(),

@@ -6,7 +6,6 @@ use deepfly_stereo::{SgmConfig, StereoError, match_rectified};
 use image::GrayImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::path::Path;
 
 /// A random texture: white noise on a grid of `cell` pixels, bilinearly interpolated, so it
 /// can be sampled at sub-pixel positions.
@@ -180,17 +179,9 @@ fn two_layers_with_occlusion() {
 /// A real scene, as a regression guard (not the benchmark): bad-2 stays under 5 %.
 #[test]
 fn real_scene_regression_guard() {
-    let dir =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/stereo/motorcycle_640x368");
-    if !dir.exists() {
-        assert!(
-            std::env::var("CI").as_deref() != Ok("true"),
-            "CI must have {}",
-            dir.display()
-        );
-        eprintln!("skipped: {} not found", dir.display());
+    let Some(dir) = deepfly_core::shared::locate("stereo/motorcycle_640x368") else {
         return;
-    }
+    };
     let scene = Scene::load(&dir).unwrap();
     let cfg = SgmConfig {
         max_disparity: scene.disparities(),

@@ -332,16 +332,9 @@ fn augment_mirrors_labels_with_maps() {
 
 #[test]
 fn from_pairs_makes_an_unlabelled_dataset() {
-    let shared = repo().join("../shared/stereo");
-    if !shared.exists() {
-        assert!(
-            std::env::var("CI").as_deref() != Ok("true"),
-            "CI must have {}",
-            shared.display()
-        );
-        eprintln!("skipped: {} not found", shared.display());
+    let Some(shared) = deepfly_core::shared::locate("stereo") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let pairs = dir.path().join("pairs");
     for scene in ["motorcycle_640x368", "kitti12_000000_crop640"] {
