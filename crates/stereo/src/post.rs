@@ -94,38 +94,61 @@ fn wta_fixed_body<const D: usize>(
     d_r: &mut [u16; D],
     s: &mut [u16; D],
 ) -> (u16, usize, u16) {
-    let mut key = u32::MAX;
-    // The sums, also stored reversed so the right-view update below runs forward.
-    for d in 0..D {
-        let v = f[d].wrapping_add(b[d]);
-        s[d] = v;
-        key = key.min(((v as u32) << 8) | d as u32);
+    // Everything in blocks of 16 lanes (one AVX2 register of u16): loops over whole arrays of
+    // D get unrolled completely and then stay scalar; 16-lane blocks vectorise.
+    const L: usize = 16;
+    let (fc, _) = f.as_chunks::<L>();
+    let (bc, _) = b.as_chunks::<L>();
+    let lane: [u32; L] = std::array::from_fn(|i| i as u32);
+    let mut kmin = [u32::MAX; L];
+    {
+        let (sc, _) = s.as_chunks_mut::<L>();
+        for (c, ((sv, fv), bv)) in sc.iter_mut().zip(fc).zip(bc).enumerate() {
+            let base = (c * L) as u32;
+            for i in 0..L {
+                let v = fv[i].wrapping_add(bv[i]);
+                sv[i] = v;
+                kmin[i] = kmin[i].min(((v as u32) << 8) | (base + lane[i]));
+            }
+        }
     }
-    // (A separate loop: fused with the one above, none of it vectorises.)
-    let mut rev = [0u16; D];
-    for d in 0..D {
-        rev[D - 1 - d] = s[d];
-    }
+    let key = kmin.iter().copied().fold(u32::MAX, u32::min);
     let (best, bd) = ((key >> 8) as u16, (key & 0xFF) as usize);
-    // Right view: window slot j is column x - (D - 1 - j), i.e. disparity d = D - 1 - j.
-    for j in 0..D {
-        let v = rev[j];
-        let better = v < best_r[j];
-        best_r[j] = if better { v } else { best_r[j] };
-        d_r[j] = if better { (D - 1 - j) as u16 } else { d_r[j] };
+    // Right view: window slot j is column x - (D - 1 - j), i.e. disparity d = D - 1 - j:
+    // block c of the window pairs with block (n - 1 - c) of s, reversed.
+    let n = D / L;
+    let (sc, _) = s.as_chunks::<L>();
+    let (brc, _) = best_r.as_chunks_mut::<L>();
+    let (drc, _) = d_r.as_chunks_mut::<L>();
+    for (c, (bv, dv)) in brc.iter_mut().zip(drc.iter_mut()).enumerate() {
+        let src = &sc[n - 1 - c];
+        let dbase = (D - 1 - c * L) as u16;
+        for i in 0..L {
+            let v = src[L - 1 - i];
+            let better = v < bv[i];
+            bv[i] = if better { v } else { bv[i] };
+            dv[i] = if better { dbase - i as u16 } else { dv[i] };
+        }
     }
-    // Second best away from the best: mask its neighbourhood, then one vector min.
-    let mut masked = *s;
-    masked[bd.saturating_sub(1)..(bd + 2).min(D)].fill(u16::MAX);
-    let second = masked.iter().copied().fold(u16::MAX, u16::min);
+    // Second best away from the best (|d - bd| > 1).
+    let mut smin = [u16::MAX; L];
+    for (c, sv) in sc.iter().enumerate() {
+        let base = (c * L) as u32;
+        for i in 0..L {
+            let d = base + lane[i];
+            let far = d + 1 < bd as u32 || d > bd as u32 + 1;
+            smin[i] = smin[i].min(if far { sv[i] } else { u16::MAX });
+        }
+    }
+    let second = smin.iter().copied().fold(u16::MAX, u16::min);
     (best, bd, second)
 }
 
 type WtaOut = (u16, usize, u16);
 
-// The kernel as functions of their own (array arguments known not to overlap) compiled for
-// AVX2 or for the baseline, chosen once per row: multiversion's clone of a const-generic
-// function does not vectorise these loops.
+// With AVX2 the kernel is written with intrinsics: the compiler leaves these loops scalar
+// (whole-array loops are unrolled first, and 16-lane blocks are not re-vectorised), and this
+// stage then costs more than the aggregation.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline(never)]
@@ -136,7 +159,67 @@ unsafe fn wta_fixed_avx2<const D: usize>(
     d_r: &mut [u16; D],
     s: &mut [u16; D],
 ) -> WtaOut {
-    wta_fixed_body::<D>(f, b, best_r, d_r, s)
+    use std::arch::x86_64::*;
+    const L: usize = 16;
+    let n = D / L;
+    debug_assert!(D % L == 0 && D <= 256);
+    // SAFETY (whole block): every load and store below is of 16 u16 at offset c * 16 < D of
+    // arrays of exactly D elements; AVX2 is enabled for this function and checked by the caller.
+    unsafe {
+        let hmin = |v: __m256i| -> u16 {
+            let m = _mm_min_epu16(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+            _mm_extract_epi16(_mm_minpos_epu16(m), 0) as u16
+        };
+        // Sums, and their minimum.
+        let mut vmin = _mm256_set1_epi16(-1);
+        for c in 0..n {
+            let v = _mm256_add_epi16(
+                _mm256_loadu_si256(f.as_ptr().add(c * L) as *const __m256i),
+                _mm256_loadu_si256(b.as_ptr().add(c * L) as *const __m256i),
+            );
+            _mm256_storeu_si256(s.as_mut_ptr().add(c * L) as *mut __m256i, v);
+            vmin = _mm256_min_epu16(vmin, v);
+        }
+        let best = hmin(vmin);
+        // First disparity with the best cost.
+        let bvec = _mm256_set1_epi16(best as i16);
+        let mut bd = 0usize;
+        for c in 0..n {
+            let v = _mm256_loadu_si256(s.as_ptr().add(c * L) as *const __m256i);
+            let mask = _mm256_movemask_epi8(_mm256_cmpeq_epi16(v, bvec)) as u32;
+            if mask != 0 {
+                bd = c * L + (mask.trailing_zeros() / 2) as usize;
+                break;
+            }
+        }
+        // Right view: window block c pairs with block n-1-c of s, reversed in its lanes.
+        let lane = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        for c in 0..n {
+            let v = _mm256_loadu_si256(s.as_ptr().add((n - 1 - c) * L) as *const __m256i);
+            let q = _mm256_permute4x64_epi64(v, 0x1B);
+            let rev = _mm256_shufflehi_epi16(_mm256_shufflelo_epi16(q, 0x1B), 0x1B);
+            let bp = best_r.as_mut_ptr().add(c * L) as *mut __m256i;
+            let dp = d_r.as_mut_ptr().add(c * L) as *mut __m256i;
+            let (br, dr) = (_mm256_loadu_si256(bp), _mm256_loadu_si256(dp));
+            let nb = _mm256_min_epu16(rev, br);
+            // Not better where the minimum is still the old value (ties keep the old one).
+            let keep = _mm256_cmpeq_epi16(nb, br);
+            let dvec = _mm256_sub_epi16(_mm256_set1_epi16((D - 1 - c * L) as i16), lane);
+            _mm256_storeu_si256(bp, nb);
+            _mm256_storeu_si256(dp, _mm256_blendv_epi8(dvec, dr, keep));
+        }
+        // Second best away from the best: lanes with d < bd - 1 or d > bd + 1.
+        let lo = _mm256_set1_epi16(bd as i16 - 1);
+        let hi = _mm256_set1_epi16(bd as i16 + 1);
+        let mut smin = _mm256_set1_epi16(-1);
+        for c in 0..n {
+            let v = _mm256_loadu_si256(s.as_ptr().add(c * L) as *const __m256i);
+            let d = _mm256_add_epi16(_mm256_set1_epi16((c * L) as i16), lane);
+            let far = _mm256_or_si256(_mm256_cmpgt_epi16(lo, d), _mm256_cmpgt_epi16(d, hi));
+            smin = _mm256_min_epu16(smin, _mm256_blendv_epi8(_mm256_set1_epi16(-1), v, far));
+        }
+        (best, bd, hmin(smin))
+    }
 }
 
 #[inline(never)]
