@@ -162,7 +162,7 @@ unsafe fn wta_fixed_avx2<const D: usize>(
     use std::arch::x86_64::*;
     const L: usize = 16;
     let n = D / L;
-    debug_assert!(D % L == 0 && D <= 256);
+    debug_assert!(D.is_multiple_of(L) && D <= 256);
     // SAFETY (whole block): every load and store below is of 16 u16 at offset c * 16 < D of
     // arrays of exactly D elements; AVX2 is enabled for this function and checked by the caller.
     unsafe {
