@@ -88,7 +88,12 @@ pub struct Timings {
     pub cost_ms: f64,
     pub aggregate_ms: f64,
     pub wta_ms: f64,
+    /// All of the following: LR check, speckles, filling, refinement, median.
     pub post_ms: f64,
+    pub lr_speckle_ms: f64,
+    pub fill_ms: f64,
+    pub refine_ms: f64,
+    pub median_ms: f64,
     pub total_ms: f64,
 }
 
@@ -289,7 +294,9 @@ impl Matcher {
             .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
             .collect();
         let matched_mask: Vec<bool> = disp.iter().map(|d| !d.is_nan()).collect();
+        let t4a = Instant::now();
         post::fill(&mut disp, &occluded, w, h);
+        let t4b = Instant::now();
         if cfg.refine {
             let (labels, n) = refine::slic(left, cfg.segment_px, 10.0, 5);
             refine::refine_with_planes(
@@ -303,6 +310,7 @@ impl Matcher {
                 0.6,
             );
         }
+        let t4c = Instant::now();
         if cfg.median {
             disp = post::median3(&disp, w, h);
         }
@@ -319,6 +327,10 @@ impl Matcher {
                 aggregate_ms: ms(t2, t3),
                 wta_ms: ms(t3, t4),
                 post_ms: ms(t4, t5),
+                lr_speckle_ms: ms(t4, t4a),
+                fill_ms: ms(t4a, t4b),
+                refine_ms: ms(t4b, t4c),
+                median_ms: ms(t4c, t5),
                 total_ms: ms(t0, t5),
             },
         })

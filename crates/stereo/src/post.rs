@@ -381,39 +381,54 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
     if max_size == 0 {
         return;
     }
-    let mut label = vec![0u32; w * h];
-    let mut next = 1u32;
-    let mut stack = Vec::new();
-    let mut members = Vec::new();
-    for start in 0..w * h {
-        if label[start] != 0 || disp[start].is_nan() {
-            continue;
-        }
-        label[start] = next;
-        stack.push(start);
-        members.clear();
-        while let Some(p) = stack.pop() {
-            members.push(p);
-            let (x, y) = (p % w, p / w);
-            let neighbours = [
-                (x > 0).then(|| p - 1),
-                (x + 1 < w).then(|| p + 1),
-                (y > 0).then(|| p - w),
-                (y + 1 < h).then(|| p + w),
-            ];
-            for q in neighbours.into_iter().flatten() {
-                if label[q] == 0 && !disp[q].is_nan() && (disp[q] - disp[p]).abs() <= max_diff {
-                    label[q] = next;
-                    stack.push(q);
+    // Flood fill from every unvisited estimate; positions travel as (x, y) so no division per
+    // pixel, and members are recorded only while the region is still small.
+    let mut seen = vec![false; w * h];
+    let mut stack: Vec<(u32, u32)> = Vec::new();
+    let mut members: Vec<usize> = Vec::with_capacity(max_size);
+    for y0 in 0..h {
+        for x0 in 0..w {
+            let start = y0 * w + x0;
+            if seen[start] || disp[start].is_nan() {
+                continue;
+            }
+            seen[start] = true;
+            stack.push((x0 as u32, y0 as u32));
+            members.clear();
+            let mut size = 0usize;
+            while let Some((x, y)) = stack.pop() {
+                let (x, y) = (x as usize, y as usize);
+                let p = y * w + x;
+                size += 1;
+                if size < max_size {
+                    members.push(p);
+                }
+                let dp = disp[p];
+                let mut visit = |q: usize, qx: usize, qy: usize| {
+                    if !seen[q] && !disp[q].is_nan() && (disp[q] - dp).abs() <= max_diff {
+                        seen[q] = true;
+                        stack.push((qx as u32, qy as u32));
+                    }
+                };
+                if x > 0 {
+                    visit(p - 1, x - 1, y);
+                }
+                if x + 1 < w {
+                    visit(p + 1, x + 1, y);
+                }
+                if y > 0 {
+                    visit(p - w, x, y - 1);
+                }
+                if y + 1 < h {
+                    visit(p + w, x, y + 1);
+                }
+            }
+            if size < max_size {
+                for &p in &members {
+                    disp[p] = NONE;
                 }
             }
         }
-        if members.len() < max_size {
-            for &p in &members {
-                disp[p] = NONE;
-            }
-        }
-        next += 1;
     }
 }
 
@@ -439,8 +454,8 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
     if holes.is_empty() {
         return;
     }
-    let mut cand = vec![[NONE; 8]; holes.len()];
-    // One sweep per direction; `carry[x]` is the last estimate met on the line through x.
+    // One sweep per direction, the eight in parallel; `carry[x]` is the last estimate met on
+    // the line through x. Each sweep fills its own column of candidates.
     let dirs: [(isize, isize); 8] = [
         (1, 0),
         (-1, 0),
@@ -451,46 +466,52 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         (1, -1),
         (-1, 1),
     ];
-    let mut carry = vec![NONE; w];
-    let mut next = vec![NONE; w];
-    for (k, &(dx, dy)) in dirs.iter().enumerate() {
-        carry.fill(NONE);
-        for yi in 0..h {
-            let y = if dy >= 0 { yi } else { h - 1 - yi };
-            let row = &disp[y * w..(y + 1) * w];
-            if dy == 0 {
-                // Along the row itself.
-                let mut last = NONE;
-                for xi in 0..w {
-                    let x = if dx >= 0 { xi } else { w - 1 - xi };
-                    let s = slot[y * w + x];
-                    if s != u32::MAX {
-                        cand[s as usize][k] = last;
+    let sweeps: Vec<Vec<f32>> = dirs
+        .par_iter()
+        .map(|&(dx, dy)| {
+            let mut col = vec![NONE; holes.len()];
+            let mut carry = vec![NONE; w];
+            let mut next = vec![NONE; w];
+            for yi in 0..h {
+                let y = if dy >= 0 { yi } else { h - 1 - yi };
+                let row = &disp[y * w..(y + 1) * w];
+                let srow = &slot[y * w..(y + 1) * w];
+                if dy == 0 {
+                    // Along the row itself.
+                    let mut last = NONE;
+                    for xi in 0..w {
+                        let x = if dx >= 0 { xi } else { w - 1 - xi };
+                        if srow[x] != u32::MAX {
+                            col[srow[x] as usize] = last;
+                        } else {
+                            last = row[x];
+                        }
+                    }
+                    continue;
+                }
+                // From the previous row (in sweep order), shifted by dx.
+                for x in 0..w {
+                    let from = x as isize - dx;
+                    let c = if (0..w as isize).contains(&from) {
+                        carry[from as usize]
                     } else {
-                        last = row[x];
+                        NONE
+                    };
+                    if srow[x] != u32::MAX {
+                        col[srow[x] as usize] = c;
+                        next[x] = c;
+                    } else {
+                        next[x] = row[x];
                     }
                 }
-                continue;
+                std::mem::swap(&mut carry, &mut next);
             }
-            // From the previous row (in sweep order), shifted by dx.
-            for x in 0..w {
-                let from = x as isize - dx;
-                let c = if (0..w as isize).contains(&from) {
-                    carry[from as usize]
-                } else {
-                    NONE
-                };
-                let s = slot[y * w + x];
-                if s != u32::MAX {
-                    cand[s as usize][k] = c;
-                    next[x] = c;
-                } else {
-                    next[x] = row[x];
-                }
-            }
-            std::mem::swap(&mut carry, &mut next);
-        }
-    }
+            col
+        })
+        .collect();
+    let cand: Vec<[f32; 8]> = (0..holes.len())
+        .map(|i| std::array::from_fn(|k| sweeps[k][i]))
+        .collect();
     let values: Vec<f32> = holes
         .par_iter()
         .zip(cand.par_iter())
