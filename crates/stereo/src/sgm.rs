@@ -107,6 +107,82 @@ pub fn pass(cost: &[u8], guide: &[u8], dims: Dims, pen: Penalties, forward: bool
     }
 }
 
+/// The path step with AVX2 intrinsics, 32 disparities per instruction and a scalar tail (the
+/// compiler's own code for `step_fixed` spends more on bookkeeping than on the arithmetic).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn step_avx2<const D: usize, const P: usize>(
+    c: &[u8; D],
+    prev: &[u8; P],
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8; P],
+) -> u8 {
+    use std::arch::x86_64::*;
+    const { assert!(P == D + 2) };
+    // SAFETY (whole block): loads at prev + k .. + k + 34 and stores at out + 1 + k .. + k + 33
+    // for k + 32 <= D stay inside arrays of D + 2; AVX2 is enabled here and checked by the
+    // caller.
+    unsafe {
+        let jump = _mm256_set1_epi8(prev_min.saturating_add(p2) as i8);
+        let pm = _mm256_set1_epi8(prev_min as i8);
+        let p1v = _mm256_set1_epi8(p1 as i8);
+        let mut m = _mm256_set1_epi8(-1);
+        let mut k = 0;
+        while k + 32 <= D {
+            let pp = prev.as_ptr().add(k);
+            let lo = _mm256_loadu_si256(pp as *const __m256i);
+            let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
+            let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
+            let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
+            let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
+            let cv = _mm256_loadu_si256(c.as_ptr().add(k) as *const __m256i);
+            let v = _mm256_add_epi8(cv, _mm256_sub_epi8(best, pm));
+            _mm256_storeu_si256(out.as_mut_ptr().add(k + 1) as *mut __m256i, v);
+            m = _mm256_min_epu8(m, v);
+            k += 32;
+        }
+        let mut r = _mm_min_epu8(_mm256_castsi256_si128(m), _mm256_extracti128_si256(m, 1));
+        r = _mm_min_epu8(r, _mm_srli_si128(r, 8));
+        r = _mm_min_epu8(r, _mm_srli_si128(r, 4));
+        r = _mm_min_epu8(r, _mm_srli_si128(r, 2));
+        r = _mm_min_epu8(r, _mm_srli_si128(r, 1));
+        let mut mm = _mm_cvtsi128_si32(r) as u8;
+        // Tail (D = 16, 48, 80): the same step, scalar.
+        let jump = prev_min.saturating_add(p2);
+        for d in k..D {
+            let near = prev[d].min(prev[d + 2]).saturating_add(p1);
+            let best = prev[d + 1].min(near).min(jump);
+            let v = c[d] + (best - prev_min);
+            out[d + 1] = v;
+            mm = mm.min(v);
+        }
+        mm
+    }
+}
+
+/// [`step_avx2`] where the CPU has it and `D` allows, else [`step_fixed`].
+#[inline(always)]
+fn step_any<const D: usize, const P: usize>(
+    avx2: bool,
+    c: &[u8; D],
+    prev: &[u8; P],
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8; P],
+) -> u8 {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is true only when the CPU reports AVX2.
+        return unsafe { step_avx2::<D, P>(c, prev, prev_min, p1, p2, out) };
+    }
+    let _ = avx2;
+    step_fixed(c, prev, prev_min, p1, p2, out)
+}
+
 /// One step with compile-time sizes: `P = D + 2` (sentinels at both ends of `prev`, `out`).
 #[inline(always)]
 fn step_fixed<const D: usize, const P: usize>(
@@ -141,6 +217,10 @@ fn pass_fixed<const D: usize, const P: usize>(
     out: &mut [u16],
 ) {
     let Dims { w, h, .. } = dims;
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
     let p1 = pen.p1 as u8;
     let lut: [u8; 256] = std::array::from_fn(|d| pen.p2_between(0, d as u8));
     let p2_of = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
@@ -167,13 +247,22 @@ fn pass_fixed<const D: usize, const P: usize>(
         let gp = &guide[yp * w..(yp + 1) * w];
         for x in 0..w {
             let c = &crow[x];
-            cv_min[x] = step_fixed(c, &pv[x], pv_min[x], p1, p2_of(g[x], gp[x]), &mut cv[x]);
+            cv_min[x] = step_any(
+                avx2,
+                c,
+                &pv[x],
+                pv_min[x],
+                p1,
+                p2_of(g[x], gp[x]),
+                &mut cv[x],
+            );
             let (pa_x, pam) = if x > 0 {
                 (&pa[x - 1], pa_min[x - 1])
             } else {
                 (&empty, 0)
             };
-            ca_min[x] = step_fixed(
+            ca_min[x] = step_any(
+                avx2,
                 c,
                 pa_x,
                 pam,
@@ -186,7 +275,8 @@ fn pass_fixed<const D: usize, const P: usize>(
             } else {
                 (&empty, 0)
             };
-            cb_min[x] = step_fixed(
+            cb_min[x] = step_any(
+                avx2,
                 c,
                 pb_x,
                 pbm,
@@ -207,7 +297,15 @@ fn pass_fixed<const D: usize, const P: usize>(
                 x + 1
             };
             let before = if xs == 0 { empty } else { hz[xp] };
-            prev_min = step_fixed(&crow[x], &before, pm, p1, p2_of(g[x], g[xp]), &mut hz[x]);
+            prev_min = step_any(
+                avx2,
+                &crow[x],
+                &before,
+                pm,
+                p1,
+                p2_of(g[x], g[xp]),
+                &mut hz[x],
+            );
         }
         sum_row(
             &mut out[y * w * D..(y + 1) * w * D],
@@ -432,6 +530,36 @@ mod tests {
             },
         );
         assert_eq!(&f[2..4], &[20, 1]);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_step_equals_the_portable_one() {
+        let mut rng = 11u32;
+        let mut byte = |hi: u32| {
+            rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            ((rng >> 16) % hi) as u8
+        };
+        for _ in 0..200 {
+            let c: [u8; 80] = std::array::from_fn(|_| byte(63));
+            let mut prev: [u8; 82] = std::array::from_fn(|_| byte(180));
+            prev[0] = BIG;
+            prev[81] = BIG;
+            let pm = *prev[1..81].iter().min().unwrap();
+            let (p1, p2) = (byte(12) + 1, byte(170) + 12);
+            let (mut a, mut b) = ([BIG; 82], [BIG; 82]);
+            let ma = step_fixed(&c, &prev, pm, p1, p2, &mut a);
+            let mb = step_any(
+                std::arch::is_x86_feature_detected!("avx2"),
+                &c,
+                &prev,
+                pm,
+                p1,
+                p2,
+                &mut b,
+            );
+            assert_eq!((ma, a), (mb, b));
+        }
     }
 
     #[test]
