@@ -1,5 +1,6 @@
 //! `make bench`: deepfly-stereo on every scene of ../shared/stereo, with OpenCV's StereoSGBM
-//! (SGBM_3WAY, bench/stereo_opencv.py) on the same scenes in the same run, both scored by the
+//! (SGBM_3WAY, bench/stereo_opencv.py) on the same scenes in the same run (interleaved per
+//! scene, the faster of a run before and after ours), both scored by the
 //! same code (deepfly_stereo::eval). Medians of BENCH_RUNS runs (default 5). Writes
 //! target/bench/stereo.json and target/bench/stereo.md.
 
@@ -52,33 +53,53 @@ fn main() {
         eprintln!("no scenes under {}: nothing to bench", shared.display());
         return;
     }
-    // The peer first, so both run on the same machine state.
-    let mut args = vec![
+    let args = vec![
         root.join("bench/stereo_opencv.py").display().to_string(),
         peer_dir.display().to_string(),
         runs.to_string(),
     ];
-    args.extend(
-        scenes
-            .iter()
-            .map(|s| format!("{}:{}", shared.join(&s.name).display(), s.disparities())),
-    );
-    let peer: HashMap<String, serde_json::Value> =
-        match std::process::Command::new("python3").args(&args).output() {
+    // The peer runs per scene right before and right after deepfly's runs on that scene and
+    // keeps the faster of its two medians: on this shared machine the load drifts over seconds,
+    // and interleaving keeps both sides under the same conditions.
+    let run_peer = |scene: &Scene| -> Option<serde_json::Value> {
+        let mut a = args.clone();
+        a.push(format!(
+            "{}:{}",
+            shared.join(&scene.name).display(),
+            scene.disparities()
+        ));
+        match std::process::Command::new("python3").args(&a).output() {
             Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout)
                 .lines()
-                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-                .map(|v| (v["scene"].as_str().unwrap_or_default().to_string(), v))
-                .collect(),
+                .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()),
             Ok(o) => {
                 eprintln!("OpenCV peer failed: {}", String::from_utf8_lossy(&o.stderr));
-                HashMap::new()
+                None
             }
             Err(e) => {
                 eprintln!("OpenCV peer not run: {e}");
-                HashMap::new()
+                None
+            }
+        }
+    };
+    let faster =
+        |a: Option<serde_json::Value>, b: Option<serde_json::Value>| -> Option<serde_json::Value> {
+            match (a, b) {
+                (Some(a), Some(b)) => {
+                    let mut m = a.clone();
+                    for k in ["ms", "ms_1thread"] {
+                        let (x, y) = (
+                            a[k].as_f64().unwrap_or(f64::MAX),
+                            b[k].as_f64().unwrap_or(f64::MAX),
+                        );
+                        m[k] = serde_json::json!(x.min(y));
+                    }
+                    Some(m)
+                }
+                (a, b) => a.or(b),
             }
         };
+    let mut peer: HashMap<String, serde_json::Value> = HashMap::new();
     let mut rows = Vec::new();
     for scene in &scenes {
         let mut cfg = SgmConfig {
@@ -95,6 +116,7 @@ fn main() {
             }
             cfg = serde_json::from_value(v).unwrap();
         }
+        let peer_before = run_peer(scene);
         // One matcher per scene, as a flight loop keeps one: a warm-up call, then timed runs.
         let mut matcher = Matcher::new(cfg).unwrap();
         let first_ms = matcher
@@ -110,6 +132,9 @@ fn main() {
             last = Some(o);
         }
         let o = last.unwrap();
+        if let Some(v) = faster(peer_before, run_peer(scene)) {
+            peer.insert(scene.name.clone(), v);
+        }
         // The optional refinement stage, measured beside the default so it can earn its place.
         let mut refined = Matcher::new(SgmConfig {
             refine: true,
