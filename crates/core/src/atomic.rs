@@ -99,8 +99,10 @@ mod tests {
     const CHILD_ENV: &str = "DEEPFLY_ATOMIC_WRITER_CHILD";
 
     /// Not a check of its own: the body of the child process that
-    /// `killed_writer_leaves_old_or_new` starts and kills. Without the variable it does nothing.
+    /// `killed_writer_leaves_old_or_new` starts (with `--ignored`) and kills. Ignored so that it
+    /// never counts as a passing test in a normal run.
     #[test]
+    #[ignore = "child process of killed_writer_leaves_old_or_new"]
     fn writer_child_process() {
         let Ok(p) = std::env::var(CHILD_ENV) else {
             return;
@@ -123,6 +125,7 @@ mod tests {
             .args([
                 "atomic::tests::writer_child_process",
                 "--exact",
+                "--ignored",
                 "--nocapture",
             ])
             .env(CHILD_ENV, &p)

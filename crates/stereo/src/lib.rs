@@ -344,6 +344,5 @@ pub fn match_rectified(
     right: &GrayImage,
     cfg: &SgmConfig,
 ) -> Result<StereoOutput, StereoError> {
-    check_pair(left, right)?;
     Matcher::new(*cfg)?.run(left, right)
 }

@@ -535,6 +535,11 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn avx2_step_equals_the_portable_one() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            // Without AVX2 both sides would be the portable step: nothing to compare.
+            eprintln!("skipped: this CPU has no AVX2");
+            return;
+        }
         let mut rng = 11u32;
         let mut byte = |hi: u32| {
             rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
@@ -549,15 +554,7 @@ mod tests {
             let (p1, p2) = (byte(12) + 1, byte(170) + 12);
             let (mut a, mut b) = ([BIG; 82], [BIG; 82]);
             let ma = step_fixed(&c, &prev, pm, p1, p2, &mut a);
-            let mb = step_any(
-                std::arch::is_x86_feature_detected!("avx2"),
-                &c,
-                &prev,
-                pm,
-                p1,
-                p2,
-                &mut b,
-            );
+            let mb = step_any(true, &c, &prev, pm, p1, p2, &mut b);
             assert_eq!((ma, a), (mb, b));
         }
     }
