@@ -5,8 +5,8 @@ use image::GrayImage;
 use multiversion::multiversion;
 use rayon::prelude::*;
 
-/// Census window: 9 wide, 7 high, 62 comparisons (the centre and one neighbour left out to fit
-/// 62 bits; costs are 0..=62).
+/// Census window: 9 wide, 7 high, 62 comparisons (every neighbour but the centre; costs are
+/// 0..=62).
 pub const WINDOW_W: i32 = 9;
 pub const WINDOW_H: i32 = 7;
 /// Largest census cost.
@@ -22,8 +22,23 @@ pub fn census(img: &GrayImage) -> Vec<u64> {
 
 /// [`census`] into a reused buffer.
 pub fn census_into(img: &GrayImage, out: &mut Vec<u64>) {
+    census_window_into(img, WINDOW_W as usize, WINDOW_H as usize, out);
+}
+
+/// Number of comparisons (the largest cost) of a `ww` x `wh` census window: every neighbour
+/// but the centre (62 for 9x7).
+pub fn window_bits(ww: usize, wh: usize) -> u8 {
+    (ww * wh - 1) as u8
+}
+
+/// [`census`] with an odd `ww` x `wh` window of at most 63 neighbours (9x7, 7x7, 7x5, 5x5 …).
+pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u64>) {
+    assert!(
+        ww % 2 == 1 && wh % 2 == 1 && ww * wh <= 64,
+        "census window {ww}x{wh}"
+    );
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let (rx, ry) = ((WINDOW_W / 2) as usize, (WINDOW_H / 2) as usize);
+    let (rx, ry) = (ww / 2, wh / 2);
     // Edge-replicated copy, so every window is a plain slice.
     let pw = w + 2 * rx;
     let px = img.as_raw();
@@ -47,11 +62,11 @@ pub fn census_into(img: &GrayImage, out: &mut Vec<u64>) {
 fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [u64]) {
     let w = row.len();
     let centre = &pad[(y + ry) * pw + rx..][..w];
-    // The 62 neighbour offsets in bit order (the centre and its right neighbour left out).
+    // The neighbour offsets in bit order (all but the centre).
     let mut offsets = Vec::with_capacity(64);
     for dy in 0..2 * ry + 1 {
         for dx in 0..2 * rx + 1 {
-            if !(dy == ry && (dx == rx || dx == rx + 1)) {
+            if !(dy == ry && dx == rx) {
                 offsets.push((y + dy) * pw + dx);
             }
         }

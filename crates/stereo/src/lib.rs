@@ -5,6 +5,7 @@
 //! speckle removal, and filling of every rejected pixel so the map is dense — the network needs
 //! a value at every pixel.
 
+pub mod band;
 pub mod census;
 pub mod eval;
 pub mod post;
@@ -46,6 +47,10 @@ pub struct SgmConfig {
     pub refine: bool,
     /// Superpixel side for the refinement, pixels.
     pub segment_px: u32,
+    /// Coarse to fine (module `band`): match at half resolution, then at full resolution
+    /// over a band of 16 disparities around the coarse estimate. Used when the range has at
+    /// least 32 disparities and the image is at least 64 pixels on each side.
+    pub pyramid: bool,
 }
 
 impl Default for SgmConfig {
@@ -62,6 +67,7 @@ impl Default for SgmConfig {
             median: true,
             refine: false,
             segment_px: 16,
+            pyramid: true,
         }
     }
 }
@@ -94,6 +100,8 @@ pub struct Timings {
     pub fill_ms: f64,
     pub refine_ms: f64,
     pub median_ms: f64,
+    /// The half-resolution match (coarse to fine only; 0 otherwise).
+    pub coarse_ms: f64,
     pub total_ms: f64,
 }
 
@@ -219,6 +227,14 @@ pub struct Matcher {
     fwd: Vec<u16>,
     bwd: Vec<u16>,
     wta: post::Wta,
+    /// Band offsets (coarse to fine).
+    offsets: Vec<u16>,
+    /// The half-resolution matcher (coarse to fine), made on first use.
+    coarse: Option<Box<Matcher>>,
+    /// Its last dense map and width.
+    coarse_disp: Vec<f32>,
+    coarse_conf: Vec<f32>,
+    coarse_w: usize,
 }
 
 impl Matcher {
@@ -232,6 +248,11 @@ impl Matcher {
             fwd: Vec::new(),
             bwd: Vec::new(),
             wta: post::Wta::default(),
+            offsets: Vec::new(),
+            coarse: None,
+            coarse_disp: Vec::new(),
+            coarse_conf: Vec::new(),
+            coarse_w: 0,
         })
     }
 
@@ -250,40 +271,104 @@ impl Matcher {
         let cfg = self.cfg;
         let (w, h) = (left.width() as usize, left.height() as usize);
         let dc = cfg.max_disparity.min(w);
-        let t0 = Instant::now();
-        let (cl, cr) = (&mut self.census_l, &mut self.census_r);
-        rayon::join(
-            || census::census_into(left, cl),
-            || census::census_into(right, cr),
-        );
-        let t1 = Instant::now();
-        census::cost_volume_into(&self.census_l, &self.census_r, w, dc, &mut self.cost);
-        let t2 = Instant::now();
         let dims = sgm::Dims { w, h, d: dc };
         let pen = sgm::Penalties {
             p1: cfg.p1,
             p2: cfg.p2,
             p2_gamma: cfg.p2_gamma,
         };
-        sgm::aggregate_into(
-            &self.cost,
-            left.as_raw(),
-            dims,
-            pen,
-            &mut self.fwd,
-            &mut self.bwd,
+        let banded = cfg.pyramid && dc >= 2 * band::K && w >= 64 && h >= 64;
+        let mut t = Timings::default();
+        let ms = |a: Instant| a.elapsed().as_secs_f64() * 1e3;
+        let t0 = Instant::now();
+        if banded {
+            // Coarse level — the same matcher at half size over half the range.
+            let (lc, rc) = rayon::join(|| band::downsample2(left), || band::downsample2(right));
+            let coarse = self.coarse.get_or_insert_with(|| {
+                Box::new(
+                    Matcher::new(SgmConfig {
+                        max_disparity: dc.div_ceil(2),
+                        speckle_size: cfg.speckle_size / 4,
+                        pyramid: false,
+                        refine: false,
+                        ..cfg
+                    })
+                    .expect("a valid config stays valid at half range"),
+                )
+            });
+            let c = coarse.run(&lc, &rc)?;
+            self.offsets = band::offsets(&c.disparity.data, &lc, left, dc);
+            self.coarse_conf = c.confidence.clone();
+            self.coarse_disp = c.disparity.data;
+            self.coarse_w = lc.width() as usize;
+            t.coarse_ms = ms(t0);
+        }
+        let t1 = Instant::now();
+        let (cl, cr) = (&mut self.census_l, &mut self.census_r);
+        rayon::join(
+            || census::census_into(left, cl),
+            || census::census_into(right, cr),
         );
+        t.census_ms = ms(t1);
+        let t2 = Instant::now();
+        if banded {
+            band::cost_volume_into(
+                &self.census_l,
+                &self.census_r,
+                &self.offsets,
+                w,
+                census::MAX_COST,
+                &mut self.cost,
+            );
+        } else {
+            census::cost_volume_into(&self.census_l, &self.census_r, w, dc, &mut self.cost);
+        }
+        t.cost_ms = ms(t2);
         let t3 = Instant::now();
-        post::winner_take_all_into(
-            &self.fwd,
-            &self.bwd,
-            w,
-            h,
-            dc,
-            cfg.uniqueness,
-            &mut self.wta,
-        );
+        if banded {
+            band::aggregate_into(
+                &self.cost,
+                &self.offsets,
+                left.as_raw(),
+                dims,
+                pen,
+                &mut self.fwd,
+                &mut self.bwd,
+            );
+        } else {
+            sgm::aggregate_into(
+                &self.cost,
+                left.as_raw(),
+                dims,
+                pen,
+                &mut self.fwd,
+                &mut self.bwd,
+            );
+        }
+        t.aggregate_ms = ms(t3);
         let t4 = Instant::now();
+        if banded {
+            band::winner_take_all_into(
+                &self.fwd,
+                &self.bwd,
+                &self.offsets,
+                dims,
+                cfg.uniqueness,
+                &mut self.wta,
+            );
+        } else {
+            post::winner_take_all_into(
+                &self.fwd,
+                &self.bwd,
+                w,
+                h,
+                dc,
+                cfg.uniqueness,
+                &mut self.wta,
+            );
+        }
+        t.wta_ms = ms(t4);
+        let t5 = Instant::now();
         let mut disp = self.wta.left.clone();
         let occluded = post::left_right_check(&mut disp, &self.wta.right, w, cfg.lr_tolerance);
         post::remove_speckles(&mut disp, w, h, cfg.speckle_size, cfg.speckle_diff);
@@ -294,9 +379,22 @@ impl Matcher {
             .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
             .collect();
         let matched_mask: Vec<bool> = disp.iter().map(|d| !d.is_nan()).collect();
-        let t4a = Instant::now();
+        t.lr_speckle_ms = ms(t5);
+        let t6 = Instant::now();
+        if banded {
+            band::fill_from_coarse(
+                &mut disp,
+                &occluded,
+                w,
+                &self.coarse_disp,
+                &self.coarse_conf,
+                self.coarse_w,
+                1.0,
+            );
+        }
         post::fill(&mut disp, &occluded, w, h);
-        let t4b = Instant::now();
+        t.fill_ms = ms(t6);
+        let t7 = Instant::now();
         if cfg.refine {
             let (labels, n) = refine::slic(left, cfg.segment_px, 10.0, 5);
             refine::refine_with_planes(
@@ -310,29 +408,20 @@ impl Matcher {
                 0.6,
             );
         }
-        let t4c = Instant::now();
+        t.refine_ms = ms(t7);
+        let t8 = Instant::now();
         if cfg.median {
             disp = post::median3(&disp, w, h);
         }
-        let t5 = Instant::now();
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        t.median_ms = ms(t8);
+        t.post_ms = ms(t5);
+        t.total_ms = ms(t0);
         Ok(StereoOutput {
             disparity: DisparityMap::new(FrameSize::new(w as u32, h as u32), disp)
                 .expect("w*h values"),
             confidence,
             matched_fraction: matched as f32 / (w * h) as f32,
-            timings: Timings {
-                census_ms: ms(t0, t1),
-                cost_ms: ms(t1, t2),
-                aggregate_ms: ms(t2, t3),
-                wta_ms: ms(t3, t4),
-                post_ms: ms(t4, t5),
-                lr_speckle_ms: ms(t4, t4a),
-                fill_ms: ms(t4a, t4b),
-                refine_ms: ms(t4b, t4c),
-                median_ms: ms(t4c, t5),
-                total_ms: ms(t0, t5),
-            },
+            timings: t,
         })
     }
 }

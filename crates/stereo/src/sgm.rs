@@ -77,7 +77,7 @@ pub struct Penalties {
 impl Penalties {
     /// P2 between pixels of intensities `a` and `b` (P1 and P2 are at most [`MAX_P2`]).
     #[inline(always)]
-    fn p2_between(&self, a: u8, b: u8) -> u8 {
+    pub(crate) fn p2_between(&self, a: u8, b: u8) -> u8 {
         if self.p2_gamma == 0 {
             return self.p2 as u8;
         }

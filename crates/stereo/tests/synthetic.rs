@@ -46,11 +46,20 @@ fn image(f: impl Fn(f32, f32) -> f32) -> GrayImage {
     })
 }
 
-fn cfg() -> SgmConfig {
-    SgmConfig {
-        max_disparity: 32,
-        ..SgmConfig::default()
-    }
+/// Both matchers: full range (32 disparities) and coarse to fine (64, the smallest range that
+/// takes the banded path).
+fn configs() -> [SgmConfig; 2] {
+    [
+        SgmConfig {
+            max_disparity: 32,
+            ..SgmConfig::default()
+        },
+        SgmConfig {
+            max_disparity: 64,
+            pyramid: true,
+            ..SgmConfig::default()
+        },
+    ]
 }
 
 /// Errors |d - truth| over pixels where `keep` holds, sorted.
@@ -83,17 +92,19 @@ fn constant_shift_to_sub_pixel() {
     // Right image: the left one moved left by d pixels (x_right = x_left - d).
     let left = image(|x, y| t.at(x, y));
     let right = image(|x, y| t.at(x + d / 2.5, y));
-    let out = match_rectified(&left, &right, &cfg()).unwrap();
-    assert_eq!(out.disparity.data.len(), (W * H) as usize);
-    assert!(out.disparity.data.iter().all(|v| v.is_finite()), "dense");
-    // Away from the left border, where x - d leaves the right image.
-    let e = errors(&out.disparity.data, |_, _| d, interior);
-    assert!(pct(&e, 0.5) < 0.2, "median error {}", pct(&e, 0.5));
-    assert!(
-        pct(&e, 0.95) < 0.5,
-        "95th percentile error {}",
-        pct(&e, 0.95)
-    );
+    for cfg in configs() {
+        let out = match_rectified(&left, &right, &cfg).unwrap();
+        assert_eq!(out.disparity.data.len(), (W * H) as usize);
+        assert!(out.disparity.data.iter().all(|v| v.is_finite()), "dense");
+        // Away from the left border, where x - d leaves the right image.
+        let e = errors(&out.disparity.data, |_, _| d, interior);
+        assert!(pct(&e, 0.5) < 0.2, "median error {}", pct(&e, 0.5));
+        assert!(
+            pct(&e, 0.95) < 0.5,
+            "95th percentile error {} ({cfg:?})",
+            pct(&e, 0.95)
+        );
+    }
 }
 
 #[test]
@@ -104,18 +115,20 @@ fn slanted_plane() {
     let left = image(|x, y| t.at(x, y));
     // x_right = x_left (1 - b) - a  =>  x_left = (x_right + a) / (1 - b), in pixels.
     let right = image(|x, y| t.at(((x * 2.5 + a) / (1.0 - b)) / 2.5, y));
-    let out = match_rectified(&left, &right, &cfg()).unwrap();
-    let e = errors(
-        &out.disparity.data,
-        |x, _| a + b * (x as f32 + 0.5),
-        interior,
-    );
-    assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
-    assert!(
-        pct(&e, 0.95) < 0.75,
-        "95th percentile error {}",
-        pct(&e, 0.95)
-    );
+    for cfg in configs() {
+        let out = match_rectified(&left, &right, &cfg).unwrap();
+        let e = errors(
+            &out.disparity.data,
+            |x, _| a + b * (x as f32 + 0.5),
+            interior,
+        );
+        assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
+        assert!(
+            pct(&e, 0.95) < 0.75,
+            "95th percentile error {} ({cfg:?})",
+            pct(&e, 0.95)
+        );
+    }
 }
 
 #[test]
@@ -141,39 +154,41 @@ fn two_layers_with_occlusion() {
             bg.at((x * 2.5 + dbg) / 2.5, y)
         }
     });
-    let out = match_rectified(&left, &right, &cfg()).unwrap();
-    let truth = |x: u32, y: u32| {
-        if inside(x as f32 + 0.5, y as f32 + 0.5) {
-            dfg
-        } else {
-            dbg
-        }
-    };
-    // Away from the square's edges (4 px) and the occluded strip left of it (dfg - dbg = 10 px).
-    let near_edge = |x: u32, y: u32| {
-        let (x, y) = (x as f32, y as f32);
-        (106.0..224.0).contains(&x) && (46.0..154.0).contains(&y) && !inside(x, y)
-            || inside(x, y) && !inside(x - 4.0, y - 4.0)
-            || inside(x, y) && !inside(x + 4.0, y + 4.0)
-    };
-    let e = errors(&out.disparity.data, truth, |x, y| {
-        interior(x, y) && !near_edge(x, y)
-    });
-    assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
-    assert!(
-        pct(&e, 0.97) < 1.0,
-        "97th percentile error {}",
-        pct(&e, 0.97)
-    );
-    // The occluded strip is filled from the background, not the foreground.
-    let strip: Vec<f32> = (60..140)
-        .map(|y| out.disparity.data[(y * W + 112) as usize])
-        .collect();
-    let bgish = strip.iter().filter(|&&v| (v - dbg).abs() < 2.0).count();
-    assert!(
-        bgish as f32 > 0.8 * strip.len() as f32,
-        "occlusion filled with {strip:?}"
-    );
+    for cfg in configs() {
+        let out = match_rectified(&left, &right, &cfg).unwrap();
+        let truth = |x: u32, y: u32| {
+            if inside(x as f32 + 0.5, y as f32 + 0.5) {
+                dfg
+            } else {
+                dbg
+            }
+        };
+        // Away from the square's edges (4 px) and the occluded strip left of it (dfg - dbg = 10 px).
+        let near_edge = |x: u32, y: u32| {
+            let (x, y) = (x as f32, y as f32);
+            (106.0..224.0).contains(&x) && (46.0..154.0).contains(&y) && !inside(x, y)
+                || inside(x, y) && !inside(x - 4.0, y - 4.0)
+                || inside(x, y) && !inside(x + 4.0, y + 4.0)
+        };
+        let e = errors(&out.disparity.data, truth, |x, y| {
+            interior(x, y) && !near_edge(x, y)
+        });
+        assert!(pct(&e, 0.5) < 0.25, "median error {}", pct(&e, 0.5));
+        assert!(
+            pct(&e, 0.97) < 1.0,
+            "97th percentile error {}",
+            pct(&e, 0.97)
+        );
+        // The occluded strip is filled from the background, not the foreground.
+        let strip: Vec<f32> = (60..140)
+            .map(|y| out.disparity.data[(y * W + 112) as usize])
+            .collect();
+        let bgish = strip.iter().filter(|&&v| (v - dbg).abs() < 2.0).count();
+        assert!(
+            bgish as f32 > 0.8 * strip.len() as f32,
+            "occlusion filled with {strip:?} ({cfg:?})"
+        );
+    }
 }
 
 /// A real scene, as a regression guard (not the benchmark): bad-2 stays under 5 %.
@@ -199,22 +214,22 @@ fn bad_inputs_give_typed_errors() {
     let img = image(|x, y| t.at(x, y));
     let small = GrayImage::from_fn(100, 80, |x, y| *img.get_pixel(x, y));
     assert!(matches!(
-        match_rectified(&img, &small, &cfg()),
+        match_rectified(&img, &small, &configs()[1]),
         Err(StereoError::SizeMismatch { .. })
     ));
     let blank = GrayImage::from_pixel(W, H, image::Luma([128]));
     assert!(matches!(
-        match_rectified(&blank, &img, &cfg()),
+        match_rectified(&blank, &img, &configs()[1]),
         Err(StereoError::NoTexture { which: "left", .. })
     ));
     let one = GrayImage::new(1, 1);
     assert!(matches!(
-        match_rectified(&one, &one, &cfg()),
+        match_rectified(&one, &one, &configs()[1]),
         Err(StereoError::TooSmall { .. })
     ));
     let bad = SgmConfig {
         max_disparity: 0,
-        ..cfg()
+        ..configs()[1]
     };
     assert!(matches!(
         match_rectified(&img, &img, &bad),

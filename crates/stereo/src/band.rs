@@ -1,0 +1,1030 @@
+//! Coarse-to-fine matching: semi-global matching at half resolution, then 8-path semi-global
+//! matching at full resolution over a band of [`K`] disparities around the coarse estimate
+//! (the hierarchical scheme of tSGM, Rothermel et al. 2012).
+//!
+//! At 640x368x64 the full volume is 15 M cells per path; the half-resolution volume is 1/8 of
+//! that and the band 1/4, so the pair costs about 3/8 of full-range matching, and the band
+//! keeps the fine level from jumping to far-off false minima in weak texture.
+//!
+//! Each pixel's band starts at its own offset `o(p)`, so a path step from `q` to `p` reads
+//! `q`'s costs shifted by `o(p) − o(q)`. Path states are stored with [`BIG`] padding on both
+//! sides, so the shifted read is a plain (unaligned) slice, and disparities outside `q`'s band
+//! are reachable only through the P2 jump, as in full-range SGM.
+
+use crate::post::NONE;
+use crate::sgm::{Dims, Penalties};
+use image::GrayImage;
+use multiversion::multiversion;
+use rayon::prelude::*;
+
+/// Disparities per band.
+pub const K: usize = 32;
+/// Bytes of one path state: `[BIG; MID] L[0..K] [BIG; ..]`.
+const STATE: usize = 128;
+/// Index of `L[0]` in a state.
+const MID: usize = K + 1;
+/// Sentinel outside a band.
+const BIG: u8 = u8::MAX;
+
+/// Half-size image, each pixel the rounded mean of a 2x2 block (odd last rows/columns dropped).
+pub fn downsample2(img: &GrayImage) -> GrayImage {
+    let (w, h) = (img.width() / 2, img.height() / 2);
+    let src = img.as_raw();
+    let sw = img.width() as usize;
+    let mut out = vec![0u8; (w * h) as usize];
+    out.par_chunks_mut(w as usize)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let (a, b) = (&src[2 * y * sw..][..sw], &src[(2 * y + 1) * sw..][..sw]);
+            for (x, o) in row.iter_mut().enumerate() {
+                let s =
+                    a[2 * x] as u16 + a[2 * x + 1] as u16 + b[2 * x] as u16 + b[2 * x + 1] as u16;
+                *o = ((s + 2) / 4) as u8;
+            }
+        });
+    GrayImage::from_raw(w, h, out).expect("w*h pixels")
+}
+
+/// Band offsets at full resolution from a dense half-resolution map `coarse` of the
+/// half-size image `small`: the band is centred on twice the coarse disparity. Where the 3x3
+/// coarse neighbourhood agrees to within the band's slack the band is centred on the middle of
+/// its range; across a depth edge it takes the neighbour whose intensity is closest to the
+/// pixel's own (joint bilateral upsampling, Kopf et al. 2007), so a pixel on the background
+/// side of an edge searches around the background.
+pub fn offsets(coarse: &[f32], small: &GrayImage, full: &GrayImage, d_count: usize) -> Vec<u16> {
+    let (cw, ch) = (small.width() as usize, small.height() as usize);
+    let (w, h) = (full.width() as usize, full.height() as usize);
+    let (si, fi) = (small.as_raw(), full.as_raw());
+    let top = d_count.saturating_sub(K) as f32;
+    let slack = (K - 6) as f32 / 2.0;
+    let mut out = vec![0u16; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let cy = (y / 2).min(ch - 1);
+        let (y0, y1) = (cy.saturating_sub(1), (cy + 1).min(ch - 1));
+        for (x, o) in row.iter_mut().enumerate() {
+            let cx = (x / 2).min(cw - 1);
+            let (x0, x1) = (cx.saturating_sub(1), (cx + 1).min(cw - 1));
+            let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+            for yy in y0..=y1 {
+                for v in &coarse[yy * cw + x0..=yy * cw + x1] {
+                    lo = lo.min(*v);
+                    hi = hi.max(*v);
+                }
+            }
+            let centre = if hi - lo <= slack {
+                lo + hi
+            } else {
+                let g = fi[y * w + x];
+                // Closest intensity, then the nearest position (the centre comes first).
+                let mut best = (g.abs_diff(si[cy * cw + cx]), coarse[cy * cw + cx]);
+                for yy in y0..=y1 {
+                    for xx in x0..=x1 {
+                        let dg = g.abs_diff(si[yy * cw + xx]);
+                        if dg < best.0 {
+                            best = (dg, coarse[yy * cw + xx]);
+                        }
+                    }
+                }
+                2.0 * best.1
+            };
+            *o = (centre.round() - (K / 2) as f32).clamp(0.0, top) as u16;
+        }
+    });
+    out
+}
+
+/// Band costs of one row: `out[x * K + k] = popcount(left[x] ^ right[x − o(x) − k])`,
+/// `max_cost` where that falls outside the image.
+#[multiversion(targets("x86_64+avx2+popcnt", "x86_64+sse4.2+popcnt", "aarch64+neon"))]
+fn cost_row(left: &[u64], right: &[u64], off: &[u16], max_cost: u8, out: &mut [u8]) {
+    for (x, (cell, &o)) in out.chunks_exact_mut(K).zip(off).enumerate() {
+        let l = left[x];
+        let o = o as usize;
+        if x + 1 >= o + K {
+            let win: &[u64; K] = right[x + 1 - o - K..=x - o].try_into().expect("K values");
+            for k in 0..K {
+                cell[k] = (l ^ win[K - 1 - k]).count_ones() as u8;
+            }
+        } else {
+            for (k, c) in cell.iter_mut().enumerate() {
+                *c = if o + k <= x {
+                    (l ^ right[x - o - k]).count_ones() as u8
+                } else {
+                    max_cost
+                };
+            }
+        }
+    }
+}
+
+/// The band cost volume `[y][x][K]`, rows in parallel.
+pub fn cost_volume_into(
+    left: &[u64],
+    right: &[u64],
+    off: &[u16],
+    w: usize,
+    max_cost: u8,
+    out: &mut Vec<u8>,
+) {
+    out.resize(left.len() * K, 0);
+    out.par_chunks_mut(w * K)
+        .zip(left.par_chunks(w).zip(right.par_chunks(w)))
+        .zip(off.par_chunks(w))
+        .for_each(|((o, (l, r)), off)| cost_row(l, r, off, max_cost, o));
+}
+
+/// One path step in band coordinates: `prev` is the state of the previous pixel on the path,
+/// whose band starts `shift` disparities below this one's; returns `min_k out`.
+#[inline(always)]
+fn step(
+    c: &[u8; K],
+    prev: &[u8; STATE],
+    shift: i32,
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8; STATE],
+) -> u8 {
+    // L_q at band index k + s sits at MID + k + s; the window starts one before (k − 1).
+    let base = window_start(shift);
+    let win: &[u8; K + 2] = prev[base..base + K + 2].try_into().expect("K + 2 values");
+    let jump = prev_min.saturating_add(p2);
+    let o: &mut [u8; K] = (&mut out[MID..MID + K]).try_into().expect("K values");
+    let mut m = u8::MAX;
+    for k in 0..K {
+        let near = win[k].min(win[k + 2]).saturating_add(p1);
+        let best = win[k + 1].min(near).min(jump);
+        let v = c[k] + (best - prev_min);
+        o[k] = v;
+        m = m.min(v);
+    }
+    m
+}
+
+/// Index in a state of the value before band index 0 of a pixel whose band starts `shift`
+/// above the previous one's (shifts beyond ±K read only sentinels).
+#[inline(always)]
+fn window_start(shift: i32) -> usize {
+    (MID as i32 + shift.clamp(-(K as i32), K as i32) - 1) as usize
+}
+
+/// [`step`] with AVX2: the whole band is one register.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn step_avx2(
+    c: &[u8; K],
+    prev: &[u8; STATE],
+    shift: i32,
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8; STATE],
+) -> u8 {
+    use std::arch::x86_64::*;
+    const { assert!(K == 32) };
+    let base = window_start(shift);
+    // SAFETY: base + 2 + 32 <= MID + 2K + 1 <= STATE, so the three loads stay in `prev`; the
+    // store covers MID .. MID + 32 of `out`; AVX2 is enabled here and checked by the caller.
+    unsafe {
+        let pp = prev.as_ptr().add(base);
+        let lo = _mm256_loadu_si256(pp as *const __m256i);
+        let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
+        let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
+        let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), _mm256_set1_epi8(p1 as i8));
+        let jump = _mm256_set1_epi8(prev_min.saturating_add(p2) as i8);
+        let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
+        let cv = _mm256_loadu_si256(c.as_ptr() as *const __m256i);
+        let v = _mm256_add_epi8(cv, _mm256_sub_epi8(best, _mm256_set1_epi8(prev_min as i8)));
+        _mm256_storeu_si256(out.as_mut_ptr().add(MID) as *mut __m256i, v);
+        let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+        let r = _mm_min_epu8(r, _mm_srli_si128(r, 8));
+        _mm_extract_epi16(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)), 0) as u8
+    }
+}
+
+/// `out = a + b + c + d` over the band, widened to u16.
+#[inline(always)]
+fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out: &mut [u16]) {
+    for k in 0..K {
+        out[k] = a[MID + k] as u16 + b[MID + k] as u16 + c[MID + k] as u16 + d[MID + k] as u16;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn sum4_avx2(
+    a: &[u8; STATE],
+    b: &[u8; STATE],
+    c: &[u8; STATE],
+    d: &[u8; STATE],
+    out: &mut [u16],
+) {
+    use std::arch::x86_64::*;
+    assert!(out.len() >= K);
+    // SAFETY: 16-byte loads at MID and MID + 16 (< STATE) and 32-byte stores at 0 and 16 of
+    // `out` (>= K = 32 values); AVX2 is enabled here and checked by the caller.
+    unsafe {
+        for half in 0..2 {
+            let at = |s: &[u8; STATE]| {
+                _mm256_cvtepu8_epi16(_mm_loadu_si128(
+                    s.as_ptr().add(MID + 16 * half) as *const __m128i
+                ))
+            };
+            let v = _mm256_add_epi16(
+                _mm256_add_epi16(at(a), at(b)),
+                _mm256_add_epi16(at(c), at(d)),
+            );
+            _mm256_storeu_si256(out.as_mut_ptr().add(16 * half) as *mut __m256i, v);
+        }
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn step_any(
+    avx2: bool,
+    c: &[u8; K],
+    prev: &[u8; STATE],
+    shift: i32,
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8; STATE],
+) -> u8 {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is true only when the CPU reports AVX2.
+        return unsafe { step_avx2(c, prev, shift, prev_min, p1, p2, out) };
+    }
+    let _ = avx2;
+    step(c, prev, shift, prev_min, p1, p2, out)
+}
+
+#[inline(always)]
+fn sum_any(
+    avx2: bool,
+    a: &[u8; STATE],
+    b: &[u8; STATE],
+    c: &[u8; STATE],
+    d: &[u8; STATE],
+    out: &mut [u16],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is true only when the CPU reports AVX2.
+        return unsafe { sum4_avx2(a, b, c, d, out) };
+    }
+    let _ = avx2;
+    sum4(a, b, c, d, out)
+}
+
+/// The horizontal path of one row with AVX2, and the sum of the four paths per pixel. The
+/// previous pixel's costs stay in a register: reloading them from memory right after storing
+/// them, one byte off, would stall on every pixel (the store cannot be forwarded to a load it
+/// only partly covers). Band shifts of up to ±2 between neighbours are register shuffles.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn horizontal_avx2(
+    crow: &[[u8; K]],
+    o: &[u16],
+    g: &[u8],
+    lut: &[u8; 256],
+    p1: u8,
+    forward: bool,
+    paths: [&[[u8; STATE]]; 3],
+    orow: &mut [u16],
+) {
+    use std::arch::x86_64::*;
+    const { assert!(K == 32) };
+    let w = crow.len();
+    let [cv, ca, cb] = paths;
+    assert!(o.len() == w && g.len() == w && cv.len() == w && ca.len() == w && cb.len() == w);
+    assert!(orow.len() == w * K);
+    // SAFETY (whole block): loads of 32 bytes from the K-byte cost cells and of 16 bytes at MID
+    // and MID + 16 of STATE-byte path states; stores of 32 u16 into `orow` at x * K (its
+    // length is w * K); AVX2 is enabled here and checked by the caller.
+    unsafe {
+        let big = _mm256_set1_epi8(-1);
+        // shifted(v, t)[k] = v[k + t], BIG outside 0..K.
+        let shifted = |v: __m256i, t: i32| -> __m256i {
+            let up = _mm256_permute2x128_si256::<0x21>(v, big);
+            let dn = _mm256_permute2x128_si256::<0x02>(v, big);
+            match t {
+                0 => v,
+                1 => _mm256_alignr_epi8::<1>(up, v),
+                2 => _mm256_alignr_epi8::<2>(up, v),
+                3 => _mm256_alignr_epi8::<3>(up, v),
+                -1 => _mm256_alignr_epi8::<15>(v, dn),
+                -2 => _mm256_alignr_epi8::<14>(v, dn),
+                -3 => _mm256_alignr_epi8::<13>(v, dn),
+                _ => unreachable!("shifts beyond 3 take the memory path"),
+            }
+        };
+        let p1v = _mm256_set1_epi8(p1 as i8);
+        let mut prev = _mm256_setzero_si256();
+        let mut prev_min = 0u8;
+        let mut spill = [BIG; 3 * K];
+        for xs in 0..w {
+            let x = if forward { xs } else { w - 1 - xs };
+            let (s, p2) = if xs == 0 {
+                (0, 0)
+            } else {
+                let xp = if forward { x - 1 } else { x + 1 };
+                (
+                    o[x] as i32 - o[xp] as i32,
+                    lut[g[x].abs_diff(g[xp]) as usize],
+                )
+            };
+            let (lo, mid, hi) = if (-2..=2).contains(&s) {
+                (shifted(prev, s - 1), shifted(prev, s), shifted(prev, s + 1))
+            } else if s.abs() > K as i32 {
+                (big, big, big)
+            } else {
+                // Rare large shifts: through memory (this one stalls).
+                _mm256_storeu_si256(spill.as_mut_ptr().add(K) as *mut __m256i, prev);
+                let at = |t: i32| {
+                    _mm256_loadu_si256(
+                        spill.as_ptr().offset(K as isize + t as isize) as *const __m256i
+                    )
+                };
+                (at(s - 1), at(s), at(s + 1))
+            };
+            let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
+            let jump = _mm256_set1_epi8(prev_min.saturating_add(p2) as i8);
+            let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
+            let c = _mm256_loadu_si256(crow[x].as_ptr() as *const __m256i);
+            let v = _mm256_add_epi8(c, _mm256_sub_epi8(best, _mm256_set1_epi8(prev_min as i8)));
+            let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+            let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
+            prev_min = _mm_extract_epi16::<0>(_mm_minpos_epu16(_mm_cvtepu8_epi16(r))) as u8;
+            prev = v;
+            // Sum of the four paths, widened to u16.
+            let at = |st: &[u8; STATE], h: usize| {
+                _mm256_cvtepu8_epi16(_mm_loadu_si128(
+                    st.as_ptr().add(MID + 16 * h) as *const __m128i
+                ))
+            };
+            let halves = [_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v)];
+            for (h, vh) in halves.into_iter().enumerate() {
+                let sum = _mm256_add_epi16(
+                    _mm256_add_epi16(_mm256_cvtepu8_epi16(vh), at(&cv[x], h)),
+                    _mm256_add_epi16(at(&ca[x], h), at(&cb[x], h)),
+                );
+                _mm256_storeu_si256(orow.as_mut_ptr().add(x * K + 16 * h) as *mut __m256i, sum);
+            }
+        }
+    }
+}
+
+fn fresh_state() -> [u8; STATE] {
+    let mut s = [BIG; STATE];
+    s[MID..MID + K].fill(0);
+    s
+}
+
+/// One pass (4 paths, forward or backward as in [`crate::sgm::pass`]) over the band volume,
+/// writing the u16 sum of its paths to `out` (`[y][x][K]`).
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+pub fn pass(
+    cost: &[u8],
+    off: &[u16],
+    guide: &[u8],
+    dims: Dims,
+    pen: Penalties,
+    forward: bool,
+    out: &mut [u16],
+) {
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    pass_body(avx2, cost, off, guide, dims, pen, forward, out)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn pass_body(
+    avx2: bool,
+    cost: &[u8],
+    off: &[u16],
+    guide: &[u8],
+    dims: Dims,
+    pen: Penalties,
+    forward: bool,
+    out: &mut [u16],
+) {
+    let Dims { w, h, .. } = dims;
+    let p1 = pen.p1 as u8;
+    let lut: [u8; 256] = std::array::from_fn(|d| pen.p2_between(0, d as u8));
+    let p2_of = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
+    let empty = fresh_state();
+    let rows = || vec![empty; w];
+    let (mut pv, mut pa, mut pb) = (rows(), rows(), rows());
+    let (mut cv, mut ca, mut cb) = (rows(), rows(), rows());
+    let (mut pv_min, mut pa_min, mut pb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
+    let (mut cv_min, mut ca_min, mut cb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
+    let mut hz = rows();
+    for ys in 0..h {
+        let y = if forward { ys } else { h - 1 - ys };
+        let yp = match (ys, forward) {
+            (0, _) => y,
+            (_, true) => y - 1,
+            (_, false) => y + 1,
+        };
+        let (crow, _) = cost[y * w * K..(y + 1) * w * K].as_chunks::<K>();
+        let (g, gp) = (&guide[y * w..(y + 1) * w], &guide[yp * w..(yp + 1) * w]);
+        let (o, op) = (&off[y * w..(y + 1) * w], &off[yp * w..(yp + 1) * w]);
+        if ys == 0 {
+            // Every path starts here: L = C.
+            for x in 0..w {
+                for st in [&mut cv[x], &mut ca[x], &mut cb[x]] {
+                    st[MID..MID + K].copy_from_slice(&crow[x]);
+                }
+                let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
+                (cv_min[x], ca_min[x], cb_min[x]) = (m, m, m);
+            }
+        } else {
+            for x in 0..w {
+                let c = &crow[x];
+                let ox = o[x] as i32;
+                cv_min[x] = step_any(
+                    avx2,
+                    c,
+                    &pv[x],
+                    ox - op[x] as i32,
+                    pv_min[x],
+                    p1,
+                    p2_of(g[x], gp[x]),
+                    &mut cv[x],
+                );
+                let (pa_x, pam, sa) = if x == 0 {
+                    (&empty, 0, 0)
+                } else {
+                    (&pa[x - 1], pa_min[x - 1], ox - op[x - 1] as i32)
+                };
+                ca_min[x] = step_any(
+                    avx2,
+                    c,
+                    pa_x,
+                    sa,
+                    pam,
+                    p1,
+                    p2_of(g[x], gp[x.saturating_sub(1)]),
+                    &mut ca[x],
+                );
+                let (pb_x, pbm, sb) = if x + 1 == w {
+                    (&empty, 0, 0)
+                } else {
+                    (&pb[x + 1], pb_min[x + 1], ox - op[x + 1] as i32)
+                };
+                cb_min[x] = step_any(
+                    avx2,
+                    c,
+                    pb_x,
+                    sb,
+                    pbm,
+                    p1,
+                    p2_of(g[x], gp[(x + 1).min(w - 1)]),
+                    &mut cb[x],
+                );
+            }
+        }
+        // Horizontal, in scan order, with the four paths summed as each pixel completes.
+        let orow = &mut out[y * w * K..(y + 1) * w * K];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: only with AVX2, which the CPU reports.
+            unsafe { horizontal_avx2(crow, o, g, &lut, p1, forward, [&cv, &ca, &cb], orow) };
+            std::mem::swap(&mut pv, &mut cv);
+            std::mem::swap(&mut pa, &mut ca);
+            std::mem::swap(&mut pb, &mut cb);
+            std::mem::swap(&mut pv_min, &mut cv_min);
+            std::mem::swap(&mut pa_min, &mut ca_min);
+            std::mem::swap(&mut pb_min, &mut cb_min);
+            continue;
+        }
+        let mut prev_min = 0u8;
+        for xs in 0..w {
+            let x = if forward { xs } else { w - 1 - xs };
+            let xp = match (xs, forward) {
+                (0, _) => x,
+                (_, true) => x - 1,
+                (_, false) => x + 1,
+            };
+            let (before, pm, s) = if xs == 0 {
+                (empty, 0, 0)
+            } else {
+                (hz[xp], prev_min, o[x] as i32 - o[xp] as i32)
+            };
+            prev_min = step_any(
+                avx2,
+                &crow[x],
+                &before,
+                s,
+                pm,
+                p1,
+                p2_of(g[x], g[xp]),
+                &mut hz[x],
+            );
+            sum_any(
+                avx2,
+                &hz[x],
+                &cv[x],
+                &ca[x],
+                &cb[x],
+                &mut orow[x * K..(x + 1) * K],
+            );
+        }
+        std::mem::swap(&mut pv, &mut cv);
+        std::mem::swap(&mut pa, &mut ca);
+        std::mem::swap(&mut pb, &mut cb);
+        std::mem::swap(&mut pv_min, &mut cv_min);
+        std::mem::swap(&mut pa_min, &mut ca_min);
+        std::mem::swap(&mut pb_min, &mut cb_min);
+    }
+}
+
+/// Both passes on two threads (see [`crate::sgm::aggregate_into`]).
+pub fn aggregate_into(
+    cost: &[u8],
+    off: &[u16],
+    guide: &[u8],
+    dims: Dims,
+    pen: Penalties,
+    f: &mut Vec<u16>,
+    b: &mut Vec<u16>,
+) {
+    f.resize(cost.len(), 0);
+    b.resize(cost.len(), 0);
+    rayon::join(
+        || pass(cost, off, guide, dims, pen, true, f),
+        || pass(cost, off, guide, dims, pen, false, b),
+    );
+}
+
+/// Winner-take-all over the band sums, as [`crate::post::winner_take_all_into`]: sub-pixel
+/// disparity of the left view (NaN where not unique, or where the minimum sits on an inner
+/// edge of the band — the true one may lie outside), the right view's integer disparity from
+/// the same costs, and the uniqueness margin.
+pub fn winner_take_all_into(
+    f: &[u16],
+    b: &[u16],
+    off: &[u16],
+    dims: Dims,
+    uniqueness: f32,
+    out: &mut crate::post::Wta,
+) {
+    let Dims { w, h, d: d_count } = dims;
+    for v in [&mut out.left, &mut out.right, &mut out.margin] {
+        v.resize(w * h, NONE);
+    }
+    out.left
+        .par_chunks_mut(w)
+        .zip(out.right.par_chunks_mut(w))
+        .zip(out.margin.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, ((lrow, rrow), mrow))| {
+            let r = y * w * K..(y + 1) * w * K;
+            wta_row(
+                &f[r.clone()],
+                &b[r],
+                &off[y * w..(y + 1) * w],
+                d_count,
+                uniqueness,
+                lrow,
+                rrow,
+                mrow,
+            );
+        });
+}
+
+/// Best sum, its band index and the best sum away from it (|k − best| > 1) over the first
+/// `valid` band indices; `s` receives the sums.
+#[inline(always)]
+fn wta_pixel(f: &[u16], b: &[u16], valid: usize, s: &mut [u16; K]) -> (u16, usize, u16) {
+    for k in 0..K {
+        s[k] = if k < valid { f[k] + b[k] } else { u16::MAX };
+    }
+    let best = s.iter().copied().fold(u16::MAX, u16::min);
+    let bk = s.iter().position(|&v| v == best).unwrap_or(0);
+    let second = s
+        .iter()
+        .enumerate()
+        .filter(|&(k, _)| k + 1 < bk || k > bk + 1)
+        .map(|(_, &v)| v)
+        .fold(u16::MAX, u16::min);
+    (best, bk, second)
+}
+
+/// [`wta_pixel`] with AVX2 (the band is two registers of u16).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn wta_pixel_avx2(
+    f: &[u16],
+    b: &[u16],
+    valid: usize,
+    s: &mut [u16; K],
+) -> (u16, usize, u16) {
+    use std::arch::x86_64::*;
+    const { assert!(K == 32) };
+    assert!(f.len() >= K && b.len() >= K);
+    // SAFETY: loads of 16 u16 at 0 and 16 of `f` and `b` (>= 32 values each) and stores into
+    // `s` (32 values); AVX2 is enabled here and checked by the caller.
+    unsafe {
+        let lane = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        let ones = _mm256_set1_epi16(-1);
+        let limit = _mm256_set1_epi16(valid as i16);
+        let sum = |h: usize| {
+            let v = _mm256_add_epi16(
+                _mm256_loadu_si256(f.as_ptr().add(16 * h) as *const __m256i),
+                _mm256_loadu_si256(b.as_ptr().add(16 * h) as *const __m256i),
+            );
+            let k = _mm256_add_epi16(lane, _mm256_set1_epi16(16 * h as i16));
+            // Lanes at k >= valid look outside the image: no candidate.
+            _mm256_blendv_epi8(
+                v,
+                ones,
+                _mm256_cmpgt_epi16(_mm256_add_epi16(k, _mm256_set1_epi16(1)), limit),
+            )
+        };
+        let (s0, s1) = (sum(0), sum(1));
+        _mm256_storeu_si256(s.as_mut_ptr() as *mut __m256i, s0);
+        _mm256_storeu_si256(s.as_mut_ptr().add(16) as *mut __m256i, s1);
+        let hmin = |v: __m256i| -> u16 {
+            let m = _mm_min_epu16(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+            _mm_extract_epi16(_mm_minpos_epu16(m), 0) as u16
+        };
+        let best = hmin(_mm256_min_epu16(s0, s1));
+        let bv = _mm256_set1_epi16(best as i16);
+        let m0 = _mm256_movemask_epi8(_mm256_cmpeq_epi16(s0, bv)) as u32 as u64;
+        let m1 = _mm256_movemask_epi8(_mm256_cmpeq_epi16(s1, bv)) as u32 as u64;
+        let bk = ((m0 | (m1 << 32)).trailing_zeros() / 2) as usize;
+        let lo = _mm256_set1_epi16(bk as i16 - 1);
+        let hi = _mm256_set1_epi16(bk as i16 + 1);
+        let far = |v: __m256i, h: usize| {
+            let k = _mm256_add_epi16(lane, _mm256_set1_epi16(16 * h as i16));
+            let keep = _mm256_or_si256(_mm256_cmpgt_epi16(lo, k), _mm256_cmpgt_epi16(k, hi));
+            _mm256_blendv_epi8(ones, v, keep)
+        };
+        let second = hmin(_mm256_min_epu16(far(s0, 0), far(s1, 1)));
+        (best, bk.min(K - 1), second)
+    }
+}
+
+/// Right view: window slot `j` is column `x − o − (K − 1 − j)`, i.e. band index `K − 1 − j`.
+#[inline(always)]
+fn right_window(s: &[u16; K], o: usize, best_r: &mut [u16], d_r: &mut [u16]) {
+    for j in 0..K {
+        let v = s[K - 1 - j];
+        if v < best_r[j] {
+            best_r[j] = v;
+            d_r[j] = (o + K - 1 - j) as u16;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn right_window_avx2(s: &[u16; K], o: usize, best_r: &mut [u16], d_r: &mut [u16]) {
+    use std::arch::x86_64::*;
+    assert!(best_r.len() >= K && d_r.len() >= K);
+    // SAFETY: 16-lane loads and stores at 0 and 16 of arrays of at least K = 32; AVX2 is
+    // enabled here and checked by the caller.
+    unsafe {
+        let lane = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        for c in 0..2 {
+            // Slots 16c .. 16c + 16 take band indices K − 1 − 16c − i: block 1 − c reversed.
+            let v = _mm256_loadu_si256(s.as_ptr().add(16 * (1 - c)) as *const __m256i);
+            let q = _mm256_permute4x64_epi64(v, 0x1B);
+            let rev = _mm256_shufflehi_epi16(_mm256_shufflelo_epi16(q, 0x1B), 0x1B);
+            let bp = best_r.as_mut_ptr().add(16 * c) as *mut __m256i;
+            let dp = d_r.as_mut_ptr().add(16 * c) as *mut __m256i;
+            let (br, dr) = (_mm256_loadu_si256(bp), _mm256_loadu_si256(dp));
+            let nb = _mm256_min_epu16(rev, br);
+            // Ties keep the old value, as the portable loop.
+            let keep = _mm256_cmpeq_epi16(nb, br);
+            let dvec = _mm256_sub_epi16(_mm256_set1_epi16((o + K - 1 - 16 * c) as i16), lane);
+            _mm256_storeu_si256(bp, nb);
+            _mm256_storeu_si256(dp, _mm256_blendv_epi8(dvec, dr, keep));
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn wta_row(
+    f: &[u16],
+    b: &[u16],
+    off: &[u16],
+    d_count: usize,
+    uniqueness: f32,
+    lrow: &mut [f32],
+    rrow: &mut [f32],
+    mrow: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    let w = lrow.len();
+    let mut best_r = vec![u16::MAX; w];
+    let mut d_r = vec![u16::MAX; w];
+    let mut s = [0u16; K];
+    for x in 0..w {
+        let (fo, bo) = (&f[x * K..(x + 1) * K], &b[x * K..(x + 1) * K]);
+        let o = off[x] as usize;
+        // Band indices that keep x − d inside the image.
+        let valid = K.min((x + 1).saturating_sub(o));
+        lrow[x] = NONE;
+        mrow[x] = 0.0;
+        if valid == 0 {
+            continue;
+        }
+        #[cfg(target_arch = "x86_64")]
+        let (best, bk, second) = if avx2 {
+            // SAFETY: only with AVX2, which the CPU reports.
+            unsafe { wta_pixel_avx2(fo, bo, valid, &mut s) }
+        } else {
+            wta_pixel(fo, bo, valid, &mut s)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let (best, bk, second) = wta_pixel(fo, bo, valid, &mut s);
+        if valid == K {
+            let r = x + 1 - o - K..x + 1 - o;
+            let (br, dr) = (&mut best_r[r.clone()], &mut d_r[r]);
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: only with AVX2, which the CPU reports.
+                unsafe { right_window_avx2(&s, o, br, dr) };
+            } else {
+                right_window(&s, o, br, dr);
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            right_window(&s, o, br, dr);
+        } else {
+            for (k, &v) in s[..valid].iter().enumerate() {
+                let xr = x - o - k;
+                if v < best_r[xr] {
+                    best_r[xr] = v;
+                    d_r[xr] = (o + k) as u16;
+                }
+            }
+        }
+        let m = second.saturating_sub(best) as f32 / best.max(1) as f32;
+        mrow[x] = m;
+        // A minimum on the band's edge is the edge of the search, not of the costs, unless the
+        // edge is the end of the disparity range.
+        let at_edge = (bk == 0 && o > 0) || (bk + 1 == K && o + K < d_count);
+        if m < uniqueness || at_edge {
+            continue;
+        }
+        let mut dsub = (o + bk) as f32;
+        if bk > 0 && bk + 1 < valid {
+            let (a, c0, c) = (s[bk - 1] as f32, s[bk] as f32, s[bk + 1] as f32);
+            let den = 2.0 * (a.max(c) - c0);
+            if den > 0.0 {
+                dsub += ((a - c) / den).clamp(-0.5, 0.5);
+            }
+        }
+        lrow[x] = dsub;
+    }
+    for (r, &d) in rrow.iter_mut().zip(&d_r) {
+        *r = if d == u16::MAX { NONE } else { d as f32 };
+    }
+}
+
+/// Fills mismatched pixels (no estimate, not occluded) from the coarse level where it can be
+/// trusted: twice the coarse disparity (bilinear) where the nearest coarse pixel was itself
+/// matched and its 3x3 neighbourhood is smooth (range at most `smooth` coarse pixels). The
+/// coarse match had twice the support and settles weak texture that the fine level leaves
+/// ambiguous; near depth edges it is blurred, so those holes are left to [`crate::post::fill`].
+pub fn fill_from_coarse(
+    disp: &mut [f32],
+    occluded: &[bool],
+    w: usize,
+    coarse: &[f32],
+    coarse_conf: &[f32],
+    cw: usize,
+    smooth: f32,
+) {
+    let ch = coarse.len() / cw;
+    disp.par_chunks_mut(w)
+        .zip(occluded.par_chunks(w))
+        .enumerate()
+        .for_each(|(y, (row, occ))| {
+            let fy = ((y as f32 - 0.5) / 2.0).clamp(0.0, (ch - 1) as f32);
+            let y0 = fy.floor() as usize;
+            let (y1, ty) = ((y0 + 1).min(ch - 1), fy - fy.floor());
+            let cy = (y / 2).min(ch - 1);
+            for (x, d) in row.iter_mut().enumerate() {
+                if !d.is_nan() || occ[x] {
+                    continue;
+                }
+                let cx = (x / 2).min(cw - 1);
+                if coarse_conf[cy * cw + cx] <= 0.0 {
+                    continue;
+                }
+                let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+                for yy in cy.saturating_sub(1)..=(cy + 1).min(ch - 1) {
+                    for v in
+                        &coarse[yy * cw + cx.saturating_sub(1)..=yy * cw + (cx + 1).min(cw - 1)]
+                    {
+                        lo = lo.min(*v);
+                        hi = hi.max(*v);
+                    }
+                }
+                if hi - lo > smooth {
+                    continue;
+                }
+                let fx = ((x as f32 - 0.5) / 2.0).clamp(0.0, (cw - 1) as f32);
+                let x0 = fx.floor() as usize;
+                let (x1, tx) = ((x0 + 1).min(cw - 1), fx - fx.floor());
+                let top = coarse[y0 * cw + x0] * (1.0 - tx) + coarse[y0 * cw + x1] * tx;
+                let bot = coarse[y1 * cw + x0] * (1.0 - tx) + coarse[y1 * cw + x1] * tx;
+                *d = 2.0 * (top * (1.0 - ty) + bot * ty);
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg(seed: &mut u64) -> u32 {
+        *seed = seed
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (*seed >> 33) as u32
+    }
+
+    fn state_of(l: &[u8; K]) -> [u8; STATE] {
+        let mut s = [BIG; STATE];
+        s[MID..MID + K].copy_from_slice(l);
+        s
+    }
+
+    #[test]
+    fn shifted_step_by_hand() {
+        // The previous pixel's band starts 2 disparities lower (shift 2): its index j is this
+        // pixel's j - 2. L_q = 50 everywhere but L_q[5] = 0 (min 0), P1 = 5, P2 = 20, C = 1:
+        // this band's index 3 sees 0 -> 1; indices 2 and 4 see it ±1 away -> 1 + 5; all others
+        // the jump, 1 + min(50, 20) = 21 (indices 30, 31 fall outside q's band: the jump too).
+        let mut lq = [50u8; K];
+        lq[5] = 0;
+        let prev = state_of(&lq);
+        let c = [1u8; K];
+        let mut out = fresh_state();
+        let m = step(&c, &prev, 2, 0, 5, 20, &mut out);
+        let mut want = [21u8; K];
+        (want[2], want[3], want[4]) = (6, 1, 6);
+        assert_eq!(&out[MID..MID + K], &want);
+        assert_eq!(m, 1);
+        // Bands that do not overlap: only the jump, C + P2.
+        let m = step(&c, &prev, K as i32 + 3, 0, 5, 20, &mut out);
+        assert_eq!(&out[MID..MID + K], &[21u8; K]);
+        assert_eq!(m, 21);
+        // The padding stays sentinels.
+        assert!(out[..MID].iter().chain(&out[MID + K..]).all(|&v| v == BIG));
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_kernels_equal_the_portable_ones() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            eprintln!("skipped: this CPU has no AVX2");
+            return;
+        }
+        let mut seed = 5u64;
+        for _ in 0..500 {
+            let c: [u8; K] = std::array::from_fn(|_| (lcg(&mut seed) % 63) as u8);
+            let lq: [u8; K] = std::array::from_fn(|_| (lcg(&mut seed) % 180) as u8);
+            let pm = *lq.iter().min().unwrap();
+            let prev = state_of(&lq);
+            let shift = (lcg(&mut seed) % 81) as i32 - 40;
+            let (p1, p2) = (
+                (lcg(&mut seed) % 12 + 1) as u8,
+                (lcg(&mut seed) % 170 + 12) as u8,
+            );
+            let (mut a, mut b) = (fresh_state(), fresh_state());
+            let ma = step(&c, &prev, shift, pm, p1, p2, &mut a);
+            // SAFETY: AVX2 checked above.
+            let mb = unsafe { step_avx2(&c, &prev, shift, pm, p1, p2, &mut b) };
+            assert_eq!((ma, a), (mb, b), "shift {shift}");
+            let f: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
+            let g: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
+            let valid = (lcg(&mut seed) as usize % K) + 1;
+            let (mut sa, mut sb) = ([0u16; K], [0u16; K]);
+            let ra = wta_pixel(&f, &g, valid, &mut sa);
+            // SAFETY: AVX2 checked above.
+            let rb = unsafe { wta_pixel_avx2(&f, &g, valid, &mut sb) };
+            assert_eq!((ra, sa), (rb, sb));
+            let o = lcg(&mut seed) as usize % 40;
+            let init: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 1800) as u16).collect();
+            let (mut bra, mut dra) = (init.clone(), vec![7u16; K]);
+            let (mut brb, mut drb) = (init, vec![7u16; K]);
+            right_window(&sa, o, &mut bra, &mut dra);
+            // SAFETY: AVX2 checked above.
+            unsafe { right_window_avx2(&sa, o, &mut brb, &mut drb) };
+            assert_eq!((bra, dra), (brb, drb));
+        }
+    }
+
+    #[test]
+    fn the_avx2_pass_equals_the_portable_one() {
+        // Whole passes (including the register-kept horizontal path and its shuffles) over a
+        // random volume with offsets that jump by 0, ±1, ±2, and far.
+        let (w, h) = (37, 9);
+        let mut seed = 9u64;
+        let cost: Vec<u8> = (0..w * h * K)
+            .map(|_| (lcg(&mut seed) % 63) as u8)
+            .collect();
+        let guide: Vec<u8> = (0..w * h).map(|_| lcg(&mut seed) as u8).collect();
+        let mut o = 20i32;
+        let off: Vec<u16> = (0..w * h)
+            .map(|_| {
+                o = (o + [0, 0, 1, -1, 2, -2, 7, -9][lcg(&mut seed) as usize % 8]).clamp(0, 40);
+                o as u16
+            })
+            .collect();
+        let dims = Dims { w, h, d: 72 };
+        let pen = Penalties {
+            p1: 10,
+            p2: 120,
+            p2_gamma: 16,
+        };
+        for forward in [true, false] {
+            let (mut a, mut b) = (vec![0u16; w * h * K], vec![0u16; w * h * K]);
+            pass_body(false, &cost, &off, &guide, dims, pen, forward, &mut a);
+            pass(&cost, &off, &guide, dims, pen, forward, &mut b);
+            assert_eq!(a, b);
+        }
+    }
+
+    #[test]
+    fn downsample_by_hand() {
+        // 2x2 blocks [10, 20; 30, 41] -> 25.25 -> 25; the odd last column is dropped.
+        let img = GrayImage::from_raw(3, 2, vec![10, 20, 99, 30, 41, 99]).unwrap();
+        let s = downsample2(&img);
+        assert_eq!(
+            (s.width(), s.height(), s.as_raw().clone()),
+            (1, 1, vec![25])
+        );
+    }
+
+    #[test]
+    fn offsets_centre_the_band() {
+        // A flat coarse map of 10: fine disparity 20, band 20 - 16 = 4 .. 35.
+        let small = GrayImage::from_pixel(4, 4, image::Luma([100]));
+        let full = GrayImage::from_pixel(8, 8, image::Luma([100]));
+        assert!(
+            offsets(&[10.0; 16], &small, &full, 64)
+                .iter()
+                .all(|&o| o == 4)
+        );
+        // Near the range ends the band is clamped into 0 .. 64 - 32.
+        assert!(
+            offsets(&[1.0; 16], &small, &full, 64)
+                .iter()
+                .all(|&o| o == 0)
+        );
+        assert!(
+            offsets(&[31.0; 16], &small, &full, 64)
+                .iter()
+                .all(|&o| o == 32)
+        );
+        // Across an edge (left half 4, right half 20, coarse) the band follows the coarse
+        // neighbour of the closest intensity: fine column 3 (dark, like the left) takes 2·4.
+        let small = GrayImage::from_fn(4, 4, |x, _| image::Luma([if x < 2 { 10 } else { 200 }]));
+        let full = GrayImage::from_fn(8, 8, |x, _| image::Luma([if x < 4 { 10 } else { 200 }]));
+        let coarse: Vec<f32> = (0..16)
+            .map(|p| if p % 4 < 2 { 4.0 } else { 20.0 })
+            .collect();
+        let o = offsets(&coarse, &small, &full, 64);
+        assert_eq!(o[3], 0); // 8 - 16 clamped
+        assert_eq!(o[4], 40 - 16);
+    }
+
+    #[test]
+    fn coarse_fill_only_where_it_is_trusted() {
+        // Fine 4x2 map with three holes; coarse 2x1 map [5, 5] (smooth, matched).
+        let mut d = vec![1.0, NONE, 1.0, NONE, 1.0, 1.0, NONE, 1.0];
+        let occluded = vec![false, false, false, true, false, false, false, false];
+        fill_from_coarse(&mut d, &occluded, 4, &[5.0, 5.0], &[0.5, 0.5], 2, 1.0);
+        // Mismatches take 2·5; the occluded pixel is left for the background fill.
+        assert_eq!(d[1], 10.0);
+        assert_eq!(d[6], 10.0);
+        assert!(d[3].is_nan());
+        // A coarse pixel that was itself filled (confidence 0), or a coarse edge, is not used.
+        let mut d = vec![NONE; 4];
+        fill_from_coarse(&mut d, &[false; 4], 4, &[5.0, 5.0], &[0.0, 0.5], 2, 1.0);
+        assert!(d[0].is_nan() && d[1].is_nan());
+        let mut d = vec![NONE; 4];
+        fill_from_coarse(&mut d, &[false; 4], 4, &[5.0, 9.0], &[0.5, 0.5], 2, 1.0);
+        assert!(d.iter().all(|v| v.is_nan()));
+    }
+}
