@@ -16,6 +16,7 @@ use crate::sgm::{Dims, Penalties};
 use image::GrayImage;
 use multiversion::multiversion;
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Disparities per band.
 pub const K: usize = 32;
@@ -52,45 +53,77 @@ pub fn downsample2(img: &GrayImage) -> GrayImage {
 /// pixel's own (joint bilateral upsampling, Kopf et al. 2007), so a pixel on the background
 /// side of an edge searches around the background.
 pub fn offsets(coarse: &[f32], small: &GrayImage, full: &GrayImage, d_count: usize) -> Vec<u16> {
+    let mut out = Vec::new();
+    offsets_into(coarse, small, full, d_count, &mut out);
+    out
+}
+
+/// [`offsets`] into a reused buffer.
+pub fn offsets_into(
+    coarse: &[f32],
+    small: &GrayImage,
+    full: &GrayImage,
+    d_count: usize,
+    out: &mut Vec<u16>,
+) {
     let (cw, ch) = (small.width() as usize, small.height() as usize);
     let (w, h) = (full.width() as usize, full.height() as usize);
     let (si, fi) = (small.as_raw(), full.as_raw());
-    let top = d_count.saturating_sub(K) as f32;
+    let top = d_count.saturating_sub(K) as i32;
     let slack = (K - 6) as f32 / 2.0;
-    let mut out = vec![0u16; w * h];
+    // Per coarse pixel: the band start when its neighbourhood is smooth, else -1 (i16: small
+    // enough to come from the heap rather than fresh pages).
+    let smooth: Vec<i16> = (0..cw * ch)
+        .into_par_iter()
+        .map(|p| {
+            let (cx, cy) = (p % cw, p / cw);
+            let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+            for yy in cy.saturating_sub(1)..=(cy + 1).min(ch - 1) {
+                for v in &coarse[yy * cw + cx.saturating_sub(1)..=yy * cw + (cx + 1).min(cw - 1)] {
+                    lo = lo.min(*v);
+                    hi = hi.max(*v);
+                }
+            }
+            if hi - lo <= slack {
+                band_start(lo + hi, top) as i16
+            } else {
+                -1
+            }
+        })
+        .collect();
+    out.resize(w * h, 0);
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         let cy = (y / 2).min(ch - 1);
         let (y0, y1) = (cy.saturating_sub(1), (cy + 1).min(ch - 1));
         for (x, o) in row.iter_mut().enumerate() {
             let cx = (x / 2).min(cw - 1);
-            let (x0, x1) = (cx.saturating_sub(1), (cx + 1).min(cw - 1));
-            let (mut lo, mut hi) = (f32::MAX, f32::MIN);
-            for yy in y0..=y1 {
-                for v in &coarse[yy * cw + x0..=yy * cw + x1] {
-                    lo = lo.min(*v);
-                    hi = hi.max(*v);
-                }
-            }
-            let centre = if hi - lo <= slack {
-                lo + hi
-            } else {
-                let g = fi[y * w + x];
-                // Closest intensity, then the nearest position (the centre comes first).
-                let mut best = (g.abs_diff(si[cy * cw + cx]), coarse[cy * cw + cx]);
-                for yy in y0..=y1 {
-                    for xx in x0..=x1 {
-                        let dg = g.abs_diff(si[yy * cw + xx]);
-                        if dg < best.0 {
-                            best = (dg, coarse[yy * cw + xx]);
+            let start = match smooth[cy * cw + cx] {
+                s if s >= 0 => s as i32,
+                _ => {
+                    let (x0, x1) = (cx.saturating_sub(1), (cx + 1).min(cw - 1));
+                    let g = fi[y * w + x];
+                    // Closest intensity, then the nearest position (the centre comes first).
+                    let mut best = (g.abs_diff(si[cy * cw + cx]), coarse[cy * cw + cx]);
+                    for yy in y0..=y1 {
+                        for xx in x0..=x1 {
+                            let dg = g.abs_diff(si[yy * cw + xx]);
+                            if dg < best.0 {
+                                best = (dg, coarse[yy * cw + xx]);
+                            }
                         }
                     }
+                    band_start(2.0 * best.1, top)
                 }
-                2.0 * best.1
             };
-            *o = (centre.round() - (K / 2) as f32).clamp(0.0, top) as u16;
+            *o = start as u16;
         }
     });
-    out
+}
+
+/// The band start for a band centred on `centre` (full-resolution disparity), in 0 ..= top.
+#[inline]
+fn band_start(centre: f32, top: i32) -> i32 {
+    ((centre + 0.5).floor() as i32 - (K / 2) as i32).clamp(0, top)
 }
 
 /// Band costs of one row: `out[x * K + k] = popcount(left[x] ^ right[x − o(x) − k])`,
@@ -385,127 +418,189 @@ fn fresh_state() -> [u8; STATE] {
     s
 }
 
-/// One pass (4 paths, forward or backward as in [`crate::sgm::pass`]) over the band volume,
-/// writing the u16 sum of its paths to `out` (`[y][x][K]`).
-#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
-pub fn pass(
-    cost: &[u8],
-    off: &[u16],
-    guide: &[u8],
-    dims: Dims,
-    pen: Penalties,
+/// Inputs shared by every row of a pass.
+#[derive(Clone, Copy)]
+pub struct PassInput<'a> {
+    /// Band costs `[y][x][K]`.
+    pub cost: &'a [u8],
+    /// Band starts `[y][x]`.
+    pub off: &'a [u16],
+    /// The left image (edge-aware P2).
+    pub guide: &'a [u8],
+    pub dims: Dims,
+    pub pen: Penalties,
+}
+
+/// The running state of one pass (4 paths), advanced one row at a time in scan order so that
+/// a caller can decide per row where its sums go (see [`aggregate_wta`]).
+#[derive(Clone)]
+pub struct PassState {
     forward: bool,
-    out: &mut [u16],
-) {
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
-    pass_body(avx2, cost, off, guide, dims, pen, forward, out)
+    avx2: bool,
+    next: usize,
+    lut: [u8; 256],
+    rows: [Vec<[u8; STATE]>; 7],
+    mins: [Vec<u8>; 6],
+}
+
+impl std::fmt::Debug for PassState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PassState")
+            .field("forward", &self.forward)
+            .field("width", &self.rows[0].len())
+            .field("next", &self.next)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PassState {
+    /// A pass over `w` columns, top to bottom and left to right when `forward`, else the
+    /// mirror image.
+    pub fn new(w: usize, pen: Penalties, forward: bool) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::arch::is_x86_feature_detected!("avx2");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        Self::with_kernels(w, pen, forward, avx2)
+    }
+
+    fn with_kernels(w: usize, pen: Penalties, forward: bool, avx2: bool) -> Self {
+        let empty = fresh_state();
+        Self {
+            forward,
+            avx2,
+            next: 0,
+            lut: std::array::from_fn(|d| pen.p2_between(0, d as u8)),
+            rows: std::array::from_fn(|_| vec![empty; w]),
+            mins: std::array::from_fn(|_| vec![0u8; w]),
+        }
+    }
+
+    /// Makes the state ready for a new pass, keeping its memory when the width is the same
+    /// (the sentinel padding is never written after creation).
+    pub fn reset(&mut self, w: usize, pen: Penalties, forward: bool) {
+        if self.rows[0].len() != w {
+            *self = Self::with_kernels(w, pen, forward, self.avx2);
+            return;
+        }
+        self.forward = forward;
+        self.next = 0;
+        self.lut = std::array::from_fn(|d| pen.p2_between(0, d as u8));
+    }
+
+    /// The image row the next call of [`PassState::row`] computes.
+    pub fn next_row(&self, h: usize) -> usize {
+        if self.forward {
+            self.next
+        } else {
+            h - 1 - self.next
+        }
+    }
+
+    /// Computes the next row in scan order and writes the sum of its four paths to `out`
+    /// (`[x][K]`, u16).
+    pub fn row(&mut self, input: &PassInput, out: &mut [u16]) {
+        pass_row(self, input, out)
+    }
+}
+
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn pass_row(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
+    pass_row_body(st, input, out)
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn pass_body(
-    avx2: bool,
-    cost: &[u8],
-    off: &[u16],
-    guide: &[u8],
-    dims: Dims,
-    pen: Penalties,
-    forward: bool,
-    out: &mut [u16],
-) {
+fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
+    let PassInput {
+        cost,
+        off,
+        guide,
+        dims,
+        pen,
+    } = *input;
     let Dims { w, h, .. } = dims;
+    let (forward, avx2, ys) = (st.forward, st.avx2, st.next);
+    st.next += 1;
     let p1 = pen.p1 as u8;
-    let lut: [u8; 256] = std::array::from_fn(|d| pen.p2_between(0, d as u8));
+    let lut = st.lut;
     let p2_of = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
     let empty = fresh_state();
-    let rows = || vec![empty; w];
-    let (mut pv, mut pa, mut pb) = (rows(), rows(), rows());
-    let (mut cv, mut ca, mut cb) = (rows(), rows(), rows());
-    let (mut pv_min, mut pa_min, mut pb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
-    let (mut cv_min, mut ca_min, mut cb_min) = (vec![0u8; w], vec![0u8; w], vec![0u8; w]);
-    let mut hz = rows();
-    for ys in 0..h {
-        let y = if forward { ys } else { h - 1 - ys };
-        let yp = match (ys, forward) {
-            (0, _) => y,
-            (_, true) => y - 1,
-            (_, false) => y + 1,
-        };
-        let (crow, _) = cost[y * w * K..(y + 1) * w * K].as_chunks::<K>();
-        let (g, gp) = (&guide[y * w..(y + 1) * w], &guide[yp * w..(yp + 1) * w]);
-        let (o, op) = (&off[y * w..(y + 1) * w], &off[yp * w..(yp + 1) * w]);
-        if ys == 0 {
-            // Every path starts here: L = C.
-            for x in 0..w {
-                for st in [&mut cv[x], &mut ca[x], &mut cb[x]] {
-                    st[MID..MID + K].copy_from_slice(&crow[x]);
-                }
-                let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
-                (cv_min[x], ca_min[x], cb_min[x]) = (m, m, m);
+    let [pv, pa, pb, cv, ca, cb, hz] = &mut st.rows;
+    let [pv_min, pa_min, pb_min, cv_min, ca_min, cb_min] = &mut st.mins;
+    let y = if forward { ys } else { h - 1 - ys };
+    let yp = match (ys, forward) {
+        (0, _) => y,
+        (_, true) => y - 1,
+        (_, false) => y + 1,
+    };
+    let (crow, _) = cost[y * w * K..(y + 1) * w * K].as_chunks::<K>();
+    let (g, gp) = (&guide[y * w..(y + 1) * w], &guide[yp * w..(yp + 1) * w]);
+    let (o, op) = (&off[y * w..(y + 1) * w], &off[yp * w..(yp + 1) * w]);
+    if ys == 0 {
+        // Every path starts here: L = C.
+        for x in 0..w {
+            for st in [&mut cv[x], &mut ca[x], &mut cb[x]] {
+                st[MID..MID + K].copy_from_slice(&crow[x]);
             }
-        } else {
-            for x in 0..w {
-                let c = &crow[x];
-                let ox = o[x] as i32;
-                cv_min[x] = step_any(
-                    avx2,
-                    c,
-                    &pv[x],
-                    ox - op[x] as i32,
-                    pv_min[x],
-                    p1,
-                    p2_of(g[x], gp[x]),
-                    &mut cv[x],
-                );
-                let (pa_x, pam, sa) = if x == 0 {
-                    (&empty, 0, 0)
-                } else {
-                    (&pa[x - 1], pa_min[x - 1], ox - op[x - 1] as i32)
-                };
-                ca_min[x] = step_any(
-                    avx2,
-                    c,
-                    pa_x,
-                    sa,
-                    pam,
-                    p1,
-                    p2_of(g[x], gp[x.saturating_sub(1)]),
-                    &mut ca[x],
-                );
-                let (pb_x, pbm, sb) = if x + 1 == w {
-                    (&empty, 0, 0)
-                } else {
-                    (&pb[x + 1], pb_min[x + 1], ox - op[x + 1] as i32)
-                };
-                cb_min[x] = step_any(
-                    avx2,
-                    c,
-                    pb_x,
-                    sb,
-                    pbm,
-                    p1,
-                    p2_of(g[x], gp[(x + 1).min(w - 1)]),
-                    &mut cb[x],
-                );
-            }
+            let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
+            (cv_min[x], ca_min[x], cb_min[x]) = (m, m, m);
         }
-        // Horizontal, in scan order, with the four paths summed as each pixel completes.
-        let orow = &mut out[y * w * K..(y + 1) * w * K];
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: only with AVX2, which the CPU reports.
-            unsafe { horizontal_avx2(crow, o, g, &lut, p1, forward, [&cv, &ca, &cb], orow) };
-            std::mem::swap(&mut pv, &mut cv);
-            std::mem::swap(&mut pa, &mut ca);
-            std::mem::swap(&mut pb, &mut cb);
-            std::mem::swap(&mut pv_min, &mut cv_min);
-            std::mem::swap(&mut pa_min, &mut ca_min);
-            std::mem::swap(&mut pb_min, &mut cb_min);
-            continue;
+    } else {
+        for x in 0..w {
+            let c = &crow[x];
+            let ox = o[x] as i32;
+            cv_min[x] = step_any(
+                avx2,
+                c,
+                &pv[x],
+                ox - op[x] as i32,
+                pv_min[x],
+                p1,
+                p2_of(g[x], gp[x]),
+                &mut cv[x],
+            );
+            let (pa_x, pam, sa) = if x == 0 {
+                (&empty, 0, 0)
+            } else {
+                (&pa[x - 1], pa_min[x - 1], ox - op[x - 1] as i32)
+            };
+            ca_min[x] = step_any(
+                avx2,
+                c,
+                pa_x,
+                sa,
+                pam,
+                p1,
+                p2_of(g[x], gp[x.saturating_sub(1)]),
+                &mut ca[x],
+            );
+            let (pb_x, pbm, sb) = if x + 1 == w {
+                (&empty, 0, 0)
+            } else {
+                (&pb[x + 1], pb_min[x + 1], ox - op[x + 1] as i32)
+            };
+            cb_min[x] = step_any(
+                avx2,
+                c,
+                pb_x,
+                sb,
+                pbm,
+                p1,
+                p2_of(g[x], gp[(x + 1).min(w - 1)]),
+                &mut cb[x],
+            );
         }
+    }
+    // Horizontal, in scan order, with the four paths summed as each pixel completes.
+    let orow = &mut out[..w * K];
+    let mut done = false;
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: only with AVX2, which the CPU reports.
+        unsafe { horizontal_avx2(crow, o, g, &lut, p1, forward, [cv, ca, cb], orow) };
+        done = true;
+    }
+    if !done {
         let mut prev_min = 0u8;
         for xs in 0..w {
             let x = if forward { xs } else { w - 1 - xs };
@@ -538,31 +633,170 @@ fn pass_body(
                 &mut orow[x * K..(x + 1) * K],
             );
         }
-        std::mem::swap(&mut pv, &mut cv);
-        std::mem::swap(&mut pa, &mut ca);
-        std::mem::swap(&mut pb, &mut cb);
-        std::mem::swap(&mut pv_min, &mut cv_min);
-        std::mem::swap(&mut pa_min, &mut ca_min);
-        std::mem::swap(&mut pb_min, &mut cb_min);
+    }
+    std::mem::swap(pv, cv);
+    std::mem::swap(pa, ca);
+    std::mem::swap(pb, cb);
+    std::mem::swap(pv_min, cv_min);
+    std::mem::swap(pa_min, ca_min);
+    std::mem::swap(pb_min, cb_min);
+}
+
+/// One whole pass, its path sums in `out` (`[y][x][K]`).
+pub fn pass(input: &PassInput, forward: bool, out: &mut [u16]) {
+    let Dims { w, h, .. } = input.dims;
+    let mut st = PassState::new(w, input.pen, forward);
+    for _ in 0..h {
+        let y = st.next_row(h);
+        st.row(input, &mut out[y * w * K..(y + 1) * w * K]);
     }
 }
 
-/// Both passes on two threads (see [`crate::sgm::aggregate_into`]).
-pub fn aggregate_into(
-    cost: &[u8],
-    off: &[u16],
-    guide: &[u8],
-    dims: Dims,
-    pen: Penalties,
-    f: &mut Vec<u16>,
-    b: &mut Vec<u16>,
+/// Rows of the sum volume shared by the two pass threads of [`aggregate_wta`]: each row is
+/// written by one thread, published through that thread's progress counter, and only then
+/// read by the other.
+struct SharedRows {
+    ptr: *mut u16,
+    len: usize,
+    row: usize,
+}
+
+// SAFETY: access goes through `row_mut`/`row`, whose callers keep writers and readers of a
+// row apart in time (release/acquire on the progress counters).
+unsafe impl Sync for SharedRows {}
+
+impl SharedRows {
+    /// # Safety
+    /// No other thread may access row `y` while the returned slice lives.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn row_mut(&self, y: usize) -> &mut [u16] {
+        assert!((y + 1) * self.row <= self.len);
+        // SAFETY: in bounds (checked); exclusive by the caller's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(y * self.row), self.row) }
+    }
+
+    /// # Safety
+    /// Row `y` must have been written and published, and no thread may write it any more.
+    unsafe fn row(&self, y: usize) -> &[u16] {
+        assert!((y + 1) * self.row <= self.len);
+        // SAFETY: in bounds (checked); no writer by the caller's contract.
+        unsafe { std::slice::from_raw_parts(self.ptr.add(y * self.row), self.row) }
+    }
+}
+
+/// Waits until `ready()` holds: spins briefly, then yields (the other pass thread is
+/// normally a few rows away).
+fn wait_for(ready: impl Fn() -> bool) {
+    let mut spins = 0u32;
+    while !ready() {
+        if spins < 1000 {
+            std::hint::spin_loop();
+            spins += 1;
+        } else {
+            std::thread::yield_now();
+        }
+    }
+}
+
+/// Both passes and winner-take-all in one go, on two threads. The forward pass stores its
+/// sums for the top half of the image and the backward pass for the bottom half; each then
+/// continues into the other half, where the other pass has already been, and finishes every
+/// row there on the spot (its own sums are still in cache). Against two full sum volumes and a
+/// separate WTA this halves the memory traffic and needs one volume (`vol`) instead of two.
+pub fn aggregate_wta(
+    input: &PassInput,
+    uniqueness: f32,
+    vol: &mut Vec<u16>,
+    out: &mut crate::post::Wta,
 ) {
-    f.resize(cost.len(), 0);
-    b.resize(cost.len(), 0);
-    rayon::join(
-        || pass(cost, off, guide, dims, pen, true, f),
-        || pass(cost, off, guide, dims, pen, false, b),
-    );
+    let mut states = None;
+    aggregate_wta_with(input, uniqueness, vol, out, &mut states);
+}
+
+/// [`aggregate_wta`] with the two pass states kept in `states` between calls (their rows are
+/// about 0.6 MB each at 640 columns).
+pub fn aggregate_wta_with(
+    input: &PassInput,
+    uniqueness: f32,
+    vol: &mut Vec<u16>,
+    out: &mut crate::post::Wta,
+    states: &mut Option<Box<[PassState; 2]>>,
+) {
+    let Dims { w, h, d: d_count } = input.dims;
+    let row = w * K;
+    vol.resize(h * row, 0);
+    let st = states.get_or_insert_with(|| {
+        Box::new([
+            PassState::new(w, input.pen, true),
+            PassState::new(w, input.pen, false),
+        ])
+    });
+    st[0].reset(w, input.pen, true);
+    st[1].reset(w, input.pen, false);
+    let [st_f, st_b] = &mut **st;
+    for v in [&mut out.left, &mut out.right, &mut out.margin] {
+        v.resize(w * h, NONE);
+    }
+    let mid = h / 2;
+    let shared = SharedRows {
+        ptr: vol.as_mut_ptr(),
+        len: vol.len(),
+        row,
+    };
+    // Rows 0 .. top_done are stored by the forward pass; rows bottom_done .. h by the backward.
+    let top_done = AtomicUsize::new(0);
+    let bottom_done = AtomicUsize::new(h);
+    let (l_top, l_bottom) = out.left.split_at_mut(mid * w);
+    let (r_top, r_bottom) = out.right.split_at_mut(mid * w);
+    let (m_top, m_bottom) = out.margin.split_at_mut(mid * w);
+    let off = input.off;
+    let run = |st: &mut PassState, lo: &mut [f32], ro: &mut [f32], mo: &mut [f32]| {
+        let forward = st.forward;
+        let mut local = vec![0u16; row];
+        // The forward pass finishes the bottom half (outputs from row mid), the backward the top.
+        let first = if forward { mid } else { 0 };
+        for _ in 0..h {
+            let y = st.next_row(h);
+            let stores = if forward { y < mid } else { y >= mid };
+            if stores {
+                // SAFETY: only this thread writes rows on its side of `mid`, and the other
+                // reads a row only after it is published below.
+                st.row(input, unsafe { shared.row_mut(y) });
+                if forward {
+                    top_done.store(y + 1, Ordering::Release);
+                } else {
+                    bottom_done.store(y, Ordering::Release);
+                }
+                continue;
+            }
+            st.row(input, &mut local);
+            if forward {
+                wait_for(|| bottom_done.load(Ordering::Acquire) <= y);
+            } else {
+                wait_for(|| top_done.load(Ordering::Acquire) > y);
+            }
+            // SAFETY: row y was published by the other thread, which never writes it again.
+            let other = unsafe { shared.row(y) };
+            let r = (y - first) * w..(y - first + 1) * w;
+            wta_row(
+                &local,
+                other,
+                &off[y * w..(y + 1) * w],
+                d_count,
+                uniqueness,
+                &mut lo[r.clone()],
+                &mut ro[r.clone()],
+                &mut mo[r],
+            );
+        }
+    };
+    // Two OS threads, not rayon tasks: each pass waits for the other, so both must run at
+    // once even when the pool is busy or has a single thread.
+    std::thread::scope(|s| {
+        let backward = s.spawn(|| run(st_b, l_top, r_top, m_top));
+        run(st_f, l_bottom, r_bottom, m_bottom);
+        backward.join().expect("the backward pass thread panicked");
+    });
 }
 
 /// Winner-take-all over the band sums, as [`crate::post::winner_take_all_into`]: sub-pixel
@@ -687,30 +921,113 @@ fn right_window(s: &[u16; K], o: usize, best_r: &mut [u16], d_r: &mut [u16]) {
     }
 }
 
+/// The right view's best costs and disparities for the 32 columns a pixel's band reaches,
+/// kept in registers while the row is scanned: consecutive pixels reach windows one column
+/// apart, and updating them in memory would reload each store one element off (a stall per
+/// pixel). Columns that leave the window are final and go to memory; a jump in the band start
+/// writes the window back and reloads it at the new place.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-unsafe fn right_window_avx2(s: &[u16; K], o: usize, best_r: &mut [u16], d_r: &mut [u16]) {
-    use std::arch::x86_64::*;
-    assert!(best_r.len() >= K && d_r.len() >= K);
-    // SAFETY: 16-lane loads and stores at 0 and 16 of arrays of at least K = 32; AVX2 is
-    // enabled here and checked by the caller.
-    unsafe {
+struct RightWindow {
+    c: [std::arch::x86_64::__m256i; 2],
+    d: [std::arch::x86_64::__m256i; 2],
+    at: usize,
+    open: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl RightWindow {
+    #[target_feature(enable = "avx2")]
+    fn new() -> Self {
+        use std::arch::x86_64::*;
+        let z = _mm256_setzero_si256();
+        Self {
+            c: [z; 2],
+            d: [z; 2],
+            at: 0,
+            open: false,
+        }
+    }
+
+    /// Moves the window to start at column `at`.
+    #[target_feature(enable = "avx2")]
+    fn place(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
+        use std::arch::x86_64::*;
+        if self.open && at == self.at {
+            return;
+        }
+        if self.open && at == self.at + 1 {
+            // Column `self.at` is final; everything moves down one slot.
+            best_r[self.at] = _mm256_extract_epi16::<0>(self.c[0]) as u16;
+            d_r[self.at] = _mm256_extract_epi16::<0>(self.d[0]) as u16;
+            // The column entering at the top may hold a value from an earlier window.
+            let down = |v: [__m256i; 2], top: u16| {
+                let t0 = _mm256_permute2x128_si256::<0x21>(v[0], v[1]);
+                let t1 = _mm256_permute2x128_si256::<0x21>(v[1], v[1]);
+                let hi = _mm256_alignr_epi8::<2>(t1, v[1]);
+                [
+                    _mm256_alignr_epi8::<2>(t0, v[0]),
+                    _mm256_insert_epi16::<15>(hi, top as i16),
+                ]
+            };
+            let top = at + K - 1;
+            (self.c, self.d) = (down(self.c, best_r[top]), down(self.d, d_r[top]));
+            self.at = at;
+            return;
+        }
+        self.flush(best_r, d_r);
+        assert!(at + K <= best_r.len() && at + K <= d_r.len());
+        // SAFETY: 2 x 16 u16 at `at` .. `at` + 32, inside both slices (checked).
+        unsafe {
+            let (bp, dp) = (best_r.as_ptr().add(at), d_r.as_ptr().add(at));
+            self.c = [
+                _mm256_loadu_si256(bp as *const __m256i),
+                _mm256_loadu_si256(bp.add(16) as *const __m256i),
+            ];
+            self.d = [
+                _mm256_loadu_si256(dp as *const __m256i),
+                _mm256_loadu_si256(dp.add(16) as *const __m256i),
+            ];
+        }
+        self.at = at;
+        self.open = true;
+    }
+
+    /// Writes the window back to memory.
+    #[target_feature(enable = "avx2")]
+    fn flush(&mut self, best_r: &mut [u16], d_r: &mut [u16]) {
+        use std::arch::x86_64::*;
+        if !self.open {
+            return;
+        }
+        let at = self.at;
+        assert!(at + K <= best_r.len() && at + K <= d_r.len());
+        // SAFETY: 2 x 16 u16 at `at` .. `at` + 32, inside both slices (checked).
+        unsafe {
+            let (bp, dp) = (best_r.as_mut_ptr().add(at), d_r.as_mut_ptr().add(at));
+            _mm256_storeu_si256(bp as *mut __m256i, self.c[0]);
+            _mm256_storeu_si256(bp.add(16) as *mut __m256i, self.c[1]);
+            _mm256_storeu_si256(dp as *mut __m256i, self.d[0]);
+            _mm256_storeu_si256(dp.add(16) as *mut __m256i, self.d[1]);
+        }
+        self.open = false;
+    }
+
+    /// [`right_window`] on the window: slot `j` takes band index `K − 1 − j`.
+    #[target_feature(enable = "avx2")]
+    fn update(&mut self, s: &[u16; K], o: usize) {
+        use std::arch::x86_64::*;
         let lane = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
         for c in 0..2 {
-            // Slots 16c .. 16c + 16 take band indices K − 1 − 16c − i: block 1 − c reversed.
-            let v = _mm256_loadu_si256(s.as_ptr().add(16 * (1 - c)) as *const __m256i);
-            let q = _mm256_permute4x64_epi64(v, 0x1B);
-            let rev = _mm256_shufflehi_epi16(_mm256_shufflelo_epi16(q, 0x1B), 0x1B);
-            let bp = best_r.as_mut_ptr().add(16 * c) as *mut __m256i;
-            let dp = d_r.as_mut_ptr().add(16 * c) as *mut __m256i;
-            let (br, dr) = (_mm256_loadu_si256(bp), _mm256_loadu_si256(dp));
-            let nb = _mm256_min_epu16(rev, br);
+            // SAFETY: 16 u16 at 0 or 16 of the 32 in `s`.
+            let v = unsafe { _mm256_loadu_si256(s.as_ptr().add(16 * (1 - c)) as *const __m256i) };
+            let q = _mm256_permute4x64_epi64::<0x1B>(v);
+            let rev = _mm256_shufflehi_epi16::<0x1B>(_mm256_shufflelo_epi16::<0x1B>(q));
+            let nb = _mm256_min_epu16(rev, self.c[c]);
             // Ties keep the old value, as the portable loop.
-            let keep = _mm256_cmpeq_epi16(nb, br);
+            let keep = _mm256_cmpeq_epi16(nb, self.c[c]);
             let dvec = _mm256_sub_epi16(_mm256_set1_epi16((o + K - 1 - 16 * c) as i16), lane);
-            _mm256_storeu_si256(bp, nb);
-            _mm256_storeu_si256(dp, _mm256_blendv_epi8(dvec, dr, keep));
+            self.c[c] = nb;
+            self.d[c] = _mm256_blendv_epi8(dvec, self.d[c], keep);
         }
     }
 }
@@ -731,10 +1048,29 @@ fn wta_row(
     let avx2 = std::arch::is_x86_feature_detected!("avx2");
     #[cfg(not(target_arch = "x86_64"))]
     let avx2 = false;
+    wta_row_with(avx2, f, b, off, d_count, uniqueness, lrow, rrow, mrow)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn wta_row_with(
+    avx2: bool,
+    f: &[u16],
+    b: &[u16],
+    off: &[u16],
+    d_count: usize,
+    uniqueness: f32,
+    lrow: &mut [f32],
+    rrow: &mut [f32],
+    mrow: &mut [f32],
+) {
     let w = lrow.len();
     let mut best_r = vec![u16::MAX; w];
     let mut d_r = vec![u16::MAX; w];
     let mut s = [0u16; K];
+    // SAFETY: only with AVX2, which the CPU reports.
+    #[cfg(target_arch = "x86_64")]
+    let mut win = avx2.then(|| unsafe { RightWindow::new() });
     for x in 0..w {
         let (fo, bo) = (&f[x * K..(x + 1) * K], &b[x * K..(x + 1) * K]);
         let o = off[x] as usize;
@@ -754,25 +1090,27 @@ fn wta_row(
         };
         #[cfg(not(target_arch = "x86_64"))]
         let (best, bk, second) = wta_pixel(fo, bo, valid, &mut s);
-        if valid == K {
-            let r = x + 1 - o - K..x + 1 - o;
-            let (br, dr) = (&mut best_r[r.clone()], &mut d_r[r]);
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: only with AVX2, which the CPU reports.
-                unsafe { right_window_avx2(&s, o, br, dr) };
-            } else {
-                right_window(&s, o, br, dr);
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            right_window(&s, o, br, dr);
-        } else {
-            for (k, &v) in s[..valid].iter().enumerate() {
-                let xr = x - o - k;
-                if v < best_r[xr] {
-                    best_r[xr] = v;
-                    d_r[xr] = (o + k) as u16;
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY (both calls): only with AVX2, which the CPU reports.
+            if valid == K {
+                let win = win.as_mut().expect("made when avx2");
+                unsafe {
+                    win.place(x + 1 - o - K, &mut best_r, &mut d_r);
+                    win.update(&s, o);
                 }
+            } else {
+                let win = win.as_mut().expect("made when avx2");
+                unsafe { win.flush(&mut best_r, &mut d_r) };
+                right_scalar(&s, valid, x, o, &mut best_r, &mut d_r);
+            }
+        }
+        if !avx2 {
+            if valid == K {
+                let r = x + 1 - o - K..x + 1 - o;
+                right_window(&s, o, &mut best_r[r.clone()], &mut d_r[r]);
+            } else {
+                right_scalar(&s, valid, x, o, &mut best_r, &mut d_r);
             }
         }
         let m = second.saturating_sub(best) as f32 / best.max(1) as f32;
@@ -793,8 +1131,31 @@ fn wta_row(
         }
         lrow[x] = dsub;
     }
+    #[cfg(target_arch = "x86_64")]
+    if let Some(win) = win.as_mut() {
+        // SAFETY: only with AVX2, which the CPU reports.
+        unsafe { win.flush(&mut best_r, &mut d_r) };
+    }
     for (r, &d) in rrow.iter_mut().zip(&d_r) {
         *r = if d == u16::MAX { NONE } else { d as f32 };
+    }
+}
+
+/// The right view's update for a pixel whose band is cut by the image's left edge.
+fn right_scalar(
+    s: &[u16; K],
+    valid: usize,
+    x: usize,
+    o: usize,
+    best_r: &mut [u16],
+    d_r: &mut [u16],
+) {
+    for (k, &v) in s[..valid].iter().enumerate() {
+        let xr = x - o - k;
+        if v < best_r[xr] {
+            best_r[xr] = v;
+            d_r[xr] = (o + k) as u16;
+        }
     }
 }
 
@@ -923,14 +1284,6 @@ mod tests {
             // SAFETY: AVX2 checked above.
             let rb = unsafe { wta_pixel_avx2(&f, &g, valid, &mut sb) };
             assert_eq!((ra, sa), (rb, sb));
-            let o = lcg(&mut seed) as usize % 40;
-            let init: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 1800) as u16).collect();
-            let (mut bra, mut dra) = (init.clone(), vec![7u16; K]);
-            let (mut brb, mut drb) = (init, vec![7u16; K]);
-            right_window(&sa, o, &mut bra, &mut dra);
-            // SAFETY: AVX2 checked above.
-            unsafe { right_window_avx2(&sa, o, &mut brb, &mut drb) };
-            assert_eq!((bra, dra), (brb, drb));
         }
     }
 
@@ -957,11 +1310,72 @@ mod tests {
             p2: 120,
             p2_gamma: 16,
         };
+        let input = PassInput {
+            cost: &cost,
+            off: &off,
+            guide: &guide,
+            dims,
+            pen,
+        };
+        let mut sums = Vec::new();
         for forward in [true, false] {
             let (mut a, mut b) = (vec![0u16; w * h * K], vec![0u16; w * h * K]);
-            pass_body(false, &cost, &off, &guide, dims, pen, forward, &mut a);
-            pass(&cost, &off, &guide, dims, pen, forward, &mut b);
+            let mut st = PassState::with_kernels(w, pen, forward, false);
+            for _ in 0..h {
+                let y = st.next_row(h);
+                st.row(&input, &mut a[y * w * K..(y + 1) * w * K]);
+            }
+            pass(&input, forward, &mut b);
             assert_eq!(a, b);
+            sums.push(a);
+        }
+        // The fused two-thread version gives what separate passes and a separate WTA give.
+        let mut want = crate::post::Wta::default();
+        winner_take_all_into(&sums[0], &sums[1], &off, dims, 0.05, &mut want);
+        let (mut vol, mut got) = (Vec::new(), crate::post::Wta::default());
+        aggregate_wta(&input, 0.05, &mut vol, &mut got);
+        let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same(&want.left, &got.left));
+        assert!(same(&want.margin, &got.margin));
+        assert!(same(&want.right, &got.right));
+        assert!(got.left.iter().filter(|v| !v.is_nan()).count() > w * h / 4);
+    }
+
+    #[test]
+    fn avx2_wta_rows_equal_the_portable_ones() {
+        // Rows with band starts that stay, step by one or two, and jump both ways, so the
+        // right view's register window slides, reloads and meets the left edge.
+        let w = 300;
+        let mut seed = 21u64;
+        for _ in 0..20 {
+            let f: Vec<u16> = (0..w * K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
+            let b: Vec<u16> = (0..w * K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
+            let mut o = 10i32;
+            let off: Vec<u16> = (0..w)
+                .map(|_| {
+                    o = (o + [0, 0, 0, 1, -1, 2, 9, -12][lcg(&mut seed) as usize % 8]).clamp(0, 60);
+                    o as u16
+                })
+                .collect();
+            let mut outs = Vec::new();
+            for avx2 in [false, true] {
+                #[cfg(target_arch = "x86_64")]
+                let avx2 = avx2 && std::arch::is_x86_feature_detected!("avx2");
+                #[cfg(not(target_arch = "x86_64"))]
+                let avx2 = avx2 && false;
+                let (mut l, mut r, mut m) = (vec![0.0; w], vec![0.0; w], vec![0.0; w]);
+                wta_row_with(avx2, &f, &b, &off, 92, 0.05, &mut l, &mut r, &mut m);
+                outs.push([l, r, m].map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()));
+            }
+            assert_eq!(outs[0], outs[1]);
+            // Not vacuous: the right view has estimates.
+            assert!(
+                outs[0][1]
+                    .iter()
+                    .filter(|&&v| !f32::from_bits(v).is_nan())
+                    .count()
+                    > w / 2
+            );
         }
     }
 

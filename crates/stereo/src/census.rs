@@ -39,21 +39,28 @@ pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u
     );
     let (w, h) = (img.width() as usize, img.height() as usize);
     let (rx, ry) = (ww / 2, wh / 2);
-    // Edge-replicated copy, so every window is a plain slice.
+    // Edge-replicated copy, so every window is a plain slice. The copy is kept per thread:
+    // fresh memory would be page-faulted in on every call.
+    thread_local! {
+        static PAD: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
     let pw = w + 2 * rx;
     let px = img.as_raw();
-    let mut pad = vec![0u8; pw * (h + 2 * ry)];
-    for (py, prow) in pad.chunks_mut(pw).enumerate() {
-        let src = &px[py.saturating_sub(ry).min(h - 1) * w..][..w];
-        prow[..rx].fill(src[0]);
-        prow[rx..rx + w].copy_from_slice(src);
-        prow[rx + w..].fill(src[w - 1]);
-    }
-    out.clear();
-    out.resize(w * h, 0);
-    out.par_chunks_mut(w)
-        .enumerate()
-        .for_each(|(y, row)| census_row(&pad, pw, y, rx, ry, row));
+    PAD.with_borrow_mut(|pad| {
+        pad.resize(pw * (h + 2 * ry), 0);
+        for (py, prow) in pad.chunks_mut(pw).enumerate() {
+            let src = &px[py.saturating_sub(ry).min(h - 1) * w..][..w];
+            prow[..rx].fill(src[0]);
+            prow[rx..rx + w].copy_from_slice(src);
+            prow[rx + w..].fill(src[w - 1]);
+        }
+        out.clear();
+        out.resize(w * h, 0);
+        let pad: &[u8] = pad;
+        out.par_chunks_mut(w)
+            .enumerate()
+            .for_each(|(y, row)| census_row(pad, pw, y, rx, ry, row));
+    });
 }
 
 /// One row of census descriptors, built a byte (8 comparisons) at a time over the whole row —

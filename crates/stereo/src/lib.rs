@@ -229,6 +229,11 @@ pub struct Matcher {
     wta: post::Wta,
     /// Band offsets (coarse to fine).
     offsets: Vec<u16>,
+    /// The banded passes' states, kept between calls.
+    pass_states: Option<Box<[band::PassState; 2]>>,
+    /// Working copies of the map and the occlusion mask.
+    disp: Vec<f32>,
+    occluded: Vec<bool>,
     /// The half-resolution matcher (coarse to fine), made on first use.
     coarse: Option<Box<Matcher>>,
     /// Its last dense map and width.
@@ -249,6 +254,9 @@ impl Matcher {
             bwd: Vec::new(),
             wta: post::Wta::default(),
             offsets: Vec::new(),
+            pass_states: None,
+            disp: Vec::new(),
+            occluded: Vec::new(),
             coarse: None,
             coarse_disp: Vec::new(),
             coarse_conf: Vec::new(),
@@ -297,8 +305,8 @@ impl Matcher {
                 )
             });
             let c = coarse.run(&lc, &rc)?;
-            self.offsets = band::offsets(&c.disparity.data, &lc, left, dc);
-            self.coarse_conf = c.confidence.clone();
+            band::offsets_into(&c.disparity.data, &lc, left, dc, &mut self.offsets);
+            self.coarse_conf = c.confidence;
             self.coarse_disp = c.disparity.data;
             self.coarse_w = lc.width() as usize;
             t.coarse_ms = ms(t0);
@@ -326,14 +334,20 @@ impl Matcher {
         t.cost_ms = ms(t2);
         let t3 = Instant::now();
         if banded {
-            band::aggregate_into(
-                &self.cost,
-                &self.offsets,
-                left.as_raw(),
+            // Aggregation and WTA in one (band::aggregate_wta); timed as aggregation.
+            let input = band::PassInput {
+                cost: &self.cost,
+                off: &self.offsets,
+                guide: left.as_raw(),
                 dims,
                 pen,
+            };
+            band::aggregate_wta_with(
+                &input,
+                cfg.uniqueness,
                 &mut self.fwd,
-                &mut self.bwd,
+                &mut self.wta,
+                &mut self.pass_states,
             );
         } else {
             sgm::aggregate_into(
@@ -347,16 +361,7 @@ impl Matcher {
         }
         t.aggregate_ms = ms(t3);
         let t4 = Instant::now();
-        if banded {
-            band::winner_take_all_into(
-                &self.fwd,
-                &self.bwd,
-                &self.offsets,
-                dims,
-                cfg.uniqueness,
-                &mut self.wta,
-            );
-        } else {
+        if !banded {
             post::winner_take_all_into(
                 &self.fwd,
                 &self.bwd,
@@ -369,22 +374,32 @@ impl Matcher {
         }
         t.wta_ms = ms(t4);
         let t5 = Instant::now();
-        let mut disp = self.wta.left.clone();
-        let occluded = post::left_right_check(&mut disp, &self.wta.right, w, cfg.lr_tolerance);
-        post::remove_speckles(&mut disp, w, h, cfg.speckle_size, cfg.speckle_diff);
-        let matched = disp.iter().filter(|d| !d.is_nan()).count();
+        let disp = &mut self.disp;
+        disp.clear();
+        disp.extend_from_slice(&self.wta.left);
+        let occluded = &mut self.occluded;
+        post::left_right_check_into(disp, &self.wta.right, w, cfg.lr_tolerance, occluded);
+        post::remove_speckles(disp, w, h, cfg.speckle_size, cfg.speckle_diff);
+        let mut matched = 0;
         let confidence: Vec<f32> = disp
             .iter()
             .zip(&self.wta.margin)
-            .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
+            .map(|(d, m)| {
+                matched += !d.is_nan() as usize;
+                if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) }
+            })
             .collect();
-        let matched_mask: Vec<bool> = disp.iter().map(|d| !d.is_nan()).collect();
+        let matched_mask: Vec<bool> = if cfg.refine {
+            disp.iter().map(|d| !d.is_nan()).collect()
+        } else {
+            Vec::new()
+        };
         t.lr_speckle_ms = ms(t5);
         let t6 = Instant::now();
         if banded {
             band::fill_from_coarse(
-                &mut disp,
-                &occluded,
+                disp,
+                occluded,
                 w,
                 &self.coarse_disp,
                 &self.coarse_conf,
@@ -392,13 +407,13 @@ impl Matcher {
                 1.0,
             );
         }
-        post::fill(&mut disp, &occluded, w, h);
+        post::fill(disp, occluded, w, h);
         t.fill_ms = ms(t6);
         let t7 = Instant::now();
         if cfg.refine {
             let (labels, n) = refine::slic(left, cfg.segment_px, 10.0, 5);
             refine::refine_with_planes(
-                &mut disp,
+                disp,
                 &matched_mask,
                 &labels,
                 n,
@@ -410,9 +425,14 @@ impl Matcher {
         }
         t.refine_ms = ms(t7);
         let t8 = Instant::now();
-        if cfg.median {
-            disp = post::median3(&disp, w, h);
-        }
+        // The map handed out is the only fresh allocation, besides the confidence.
+        let disp = if cfg.median {
+            let mut out = vec![0.0f32; w * h];
+            post::median3_into(disp, w, h, &mut out);
+            out
+        } else {
+            disp.clone()
+        };
         t.median_ms = ms(t8);
         t.post_ms = ms(t5);
         t.total_ms = ms(t0);

@@ -348,7 +348,21 @@ fn wta_row_impl<const D: usize>(
 /// `tol`. Returns the occlusion mask: rejected pixels whose partner in the right view has a
 /// larger disparity (a nearer surface covers them there), the case to fill from the background.
 pub fn left_right_check(left: &mut [f32], right: &[f32], w: usize, tol: f32) -> Vec<bool> {
-    let mut occluded = vec![false; left.len()];
+    let mut occluded = Vec::new();
+    left_right_check_into(left, right, w, tol, &mut occluded);
+    occluded
+}
+
+/// [`left_right_check`] with the occlusion mask in a reused buffer.
+pub fn left_right_check_into(
+    left: &mut [f32],
+    right: &[f32],
+    w: usize,
+    tol: f32,
+    occluded: &mut Vec<bool>,
+) {
+    occluded.clear();
+    occluded.resize(left.len(), false);
     left.par_chunks_mut(w)
         .zip(right.par_chunks(w))
         .zip(occluded.par_chunks_mut(w))
@@ -358,8 +372,9 @@ pub fn left_right_check(left: &mut [f32], right: &[f32], w: usize, tol: f32) -> 
                 if d.is_nan() {
                     continue;
                 }
-                let xr = x as f32 - d;
-                let xi = xr.round() as isize;
+                // Nearest column, without `round` (a library call on baseline x86-64).
+                let xr = x as f32 - d + 0.5;
+                let xi = if xr < 0.0 { -1 } else { xr as isize };
                 if xi < 0 || xi as usize >= w {
                     l[x] = NONE;
                     occ[x] = true;
@@ -372,8 +387,10 @@ pub fn left_right_check(left: &mut [f32], right: &[f32], w: usize, tol: f32) -> 
                 }
             }
         });
-    occluded
 }
+
+/// Seen flags, the flood-fill stack and a region's members.
+type SpeckleScratch = (Vec<bool>, Vec<(u32, u32)>, Vec<usize>);
 
 /// Removes connected regions (4-neighbours whose disparities differ by at most `max_diff`)
 /// smaller than `max_size` pixels: isolated blobs are usually wrong matches.
@@ -383,9 +400,31 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
     }
     // Flood fill from every unvisited estimate; positions travel as (x, y) so no division per
     // pixel, and members are recorded only while the region is still small.
-    let mut seen = vec![false; w * h];
-    let mut stack: Vec<(u32, u32)> = Vec::new();
-    let mut members: Vec<usize> = Vec::with_capacity(max_size);
+    // Working memory kept per thread (fresh memory would be page-faulted in every call).
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<SpeckleScratch> =
+            const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+    }
+    SCRATCH.with_borrow_mut(|(seen, stack, members)| {
+        seen.clear();
+        seen.resize(w * h, false);
+        stack.clear();
+        members.clear();
+        speckles_with(disp, w, h, max_size, max_diff, seen, stack, members);
+    });
+}
+
+#[allow(clippy::too_many_arguments)]
+fn speckles_with(
+    disp: &mut [f32],
+    w: usize,
+    h: usize,
+    max_size: usize,
+    max_diff: f32,
+    seen: &mut [bool],
+    stack: &mut Vec<(u32, u32)>,
+    members: &mut Vec<usize>,
+) {
     for y0 in 0..h {
         for x0 in 0..w {
             let start = y0 * w + x0;
@@ -424,7 +463,7 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
                 }
             }
             if size < max_size {
-                for &p in &members {
+                for &p in members.iter() {
                     disp[p] = NONE;
                 }
             }
@@ -442,20 +481,24 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         disp.fill(0.0);
         return;
     }
-    // Slot of every hole in the candidate table.
-    let mut slot = vec![u32::MAX; w * h];
+    // Holes row by row (the candidate table is in this order).
     let mut holes = Vec::new();
-    for (p, d) in disp.iter().enumerate() {
-        if d.is_nan() {
-            slot[p] = holes.len() as u32;
-            holes.push(p);
+    let mut row_start = Vec::with_capacity(h + 1);
+    for (y, row) in disp.chunks_exact(w).enumerate() {
+        row_start.push(holes.len());
+        for (x, d) in row.iter().enumerate() {
+            if d.is_nan() {
+                holes.push((y * w + x) as u32);
+            }
         }
     }
+    row_start.push(holes.len());
     if holes.is_empty() {
         return;
     }
     // One sweep per direction, the eight in parallel; `carry[x]` is the last estimate met on
-    // the line through x. Each sweep fills its own column of candidates.
+    // the line through x. A row of carries is computed branch-free (holes are NaN, so they
+    // keep the carried value), then read at the row's holes into the sweep's candidates.
     let dirs: [(isize, isize); 8] = [
         (1, 0),
         (-1, 0),
@@ -466,56 +509,57 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         (1, -1),
         (-1, 1),
     ];
+    let src: &[f32] = disp;
     let sweeps: Vec<Vec<f32>> = dirs
         .par_iter()
         .map(|&(dx, dy)| {
             let mut col = vec![NONE; holes.len()];
-            let mut carry = vec![NONE; w];
-            let mut next = vec![NONE; w];
+            let mut carry = vec![NONE; w + 2];
+            let mut next = vec![NONE; w + 2];
             for yi in 0..h {
                 let y = if dy >= 0 { yi } else { h - 1 - yi };
-                let row = &disp[y * w..(y + 1) * w];
-                let srow = &slot[y * w..(y + 1) * w];
+                let row = &src[y * w..(y + 1) * w];
+                let row_holes = &holes[row_start[y]..row_start[y + 1]];
                 if dy == 0 {
                     // Along the row itself.
                     let mut last = NONE;
-                    for xi in 0..w {
-                        let x = if dx >= 0 { xi } else { w - 1 - xi };
-                        if srow[x] != u32::MAX {
-                            col[srow[x] as usize] = last;
-                        } else {
-                            last = row[x];
+                    let n = &mut next[1..w + 1];
+                    if dx > 0 {
+                        for x in 0..w {
+                            n[x] = last;
+                            last = if row[x].is_nan() { last } else { row[x] };
                         }
+                    } else {
+                        for x in (0..w).rev() {
+                            n[x] = last;
+                            last = if row[x].is_nan() { last } else { row[x] };
+                        }
+                    }
+                    for (i, &p) in row_holes.iter().enumerate() {
+                        col[row_start[y] + i] = n[p as usize - y * w];
                     }
                     continue;
                 }
-                // From the previous row (in sweep order), shifted by dx.
-                for x in 0..w {
-                    let from = x as isize - dx;
-                    let c = if (0..w as isize).contains(&from) {
-                        carry[from as usize]
-                    } else {
-                        NONE
-                    };
-                    if srow[x] != u32::MAX {
-                        col[srow[x] as usize] = c;
-                        next[x] = c;
-                    } else {
-                        next[x] = row[x];
-                    }
+                // From the previous row (in sweep order), shifted by dx: carry is padded by
+                // one NONE on each side, so position x reads carry[1 + x - dx].
+                let from = &carry[(1 - dx) as usize..(1 - dx) as usize + w];
+                for (i, &p) in row_holes.iter().enumerate() {
+                    col[row_start[y] + i] = from[p as usize - y * w];
+                }
+                for ((n, &c), &d) in next[1..w + 1].iter_mut().zip(from).zip(row) {
+                    *n = if d.is_nan() { c } else { d };
                 }
                 std::mem::swap(&mut carry, &mut next);
             }
             col
         })
         .collect();
-    let cand: Vec<[f32; 8]> = (0..holes.len())
-        .map(|i| std::array::from_fn(|k| sweeps[k][i]))
-        .collect();
     let values: Vec<f32> = holes
         .par_iter()
-        .zip(cand.par_iter())
-        .map(|(&p, c)| {
+        .enumerate()
+        .map(|(i, &p)| {
+            let p = p as usize;
+            let c: [f32; 8] = std::array::from_fn(|k| sweeps[k][i]);
             // Near the left edge a surface whose disparity exceeds the column leaves the right
             // image, so it could not be matched: continue the nearest estimate on its right
             // (direction 1 sweeps right to left) rather than guess from the background.
@@ -523,19 +567,12 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
             if !right.is_nan() && right >= (p % w) as f32 {
                 return right;
             }
-            let mut v = [0.0f32; 8];
-            let mut n = 0;
-            for &d in c {
-                if !d.is_nan() {
-                    v[n] = d;
-                    n += 1;
-                }
-            }
+            let n = c.iter().filter(|d| !d.is_nan()).count();
             if n == 0 {
                 return 0.0;
             }
-            let v = &mut v[..n];
-            v.sort_unstable_by(f32::total_cmp);
+            // Missing candidates sort last.
+            let v = sort8(c.map(|d| if d.is_nan() { f32::INFINITY } else { d }));
             if occluded[p] {
                 v[1.min(n - 1)]
             } else {
@@ -544,8 +581,40 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         })
         .collect();
     for (&p, v) in holes.iter().zip(values) {
-        disp[p] = v;
+        disp[p as usize] = v;
     }
+}
+
+/// Sorts 8 values (no NaN) with Batcher's 19-comparator network, branch-free.
+#[inline(always)]
+fn sort8(mut v: [f32; 8]) -> [f32; 8] {
+    const NET: [(usize, usize); 19] = [
+        (0, 1),
+        (2, 3),
+        (4, 5),
+        (6, 7),
+        (0, 2),
+        (1, 3),
+        (4, 6),
+        (5, 7),
+        (1, 2),
+        (5, 6),
+        (0, 4),
+        (1, 5),
+        (2, 6),
+        (3, 7),
+        (2, 4),
+        (3, 5),
+        (1, 2),
+        (3, 4),
+        (5, 6),
+    ];
+    for (i, j) in NET {
+        let (a, b) = (v[i], v[j]);
+        v[i] = if a < b { a } else { b };
+        v[j] = if a < b { b } else { a };
+    }
+    v
 }
 
 /// Median of 9 by the classic 19 compare-exchange network (Paeth), branch-free.
@@ -581,17 +650,79 @@ fn median9(mut p: [f32; 9]) -> f32 {
 /// 3x3 median of a dense map (edges replicated).
 pub fn median3(disp: &[f32], w: usize, h: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let rows = [y.saturating_sub(1), y, (y + 1).min(h - 1)].map(|r| &disp[r * w..(r + 1) * w]);
-        for (x, o) in row.iter_mut().enumerate() {
-            let (l, r) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            *o = median9([
-                rows[0][l], rows[0][x], rows[0][r], rows[1][l], rows[1][x], rows[1][r], rows[2][l],
-                rows[2][x], rows[2][r],
-            ]);
-        }
-    });
+    median3_into(disp, w, h, &mut out);
     out
+}
+
+/// [`median3`] into `out` (w * h values). Interior pixels go 8 at a time through the network
+/// with plain comparisons (no NaN in a dense map), which vectorises.
+pub fn median3_into(disp: &[f32], w: usize, h: usize, out: &mut [f32]) {
+    out.par_chunks_mut(w)
+        .enumerate()
+        .for_each(|(y, row)| median_row(disp, w, h, y, row));
+}
+
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn median_row(disp: &[f32], w: usize, h: usize, y: usize, row: &mut [f32]) {
+    let rows = [y.saturating_sub(1), y, (y + 1).min(h - 1)].map(|r| &disp[r * w..(r + 1) * w]);
+    let at = |x: usize| {
+        let (l, r) = (x.saturating_sub(1), (x + 1).min(w - 1));
+        median9([
+            rows[0][l], rows[0][x], rows[0][r], rows[1][l], rows[1][x], rows[1][r], rows[2][l],
+            rows[2][x], rows[2][r],
+        ])
+    };
+    const L: usize = 8;
+    let mut x = 1;
+    while x + L < w {
+        let mut p = [[0.0f32; L]; 9];
+        for (k, lane) in p.iter_mut().enumerate() {
+            let (r, dx) = (k / 3, k % 3);
+            lane.copy_from_slice(&rows[r][x + dx - 1..x + dx - 1 + L]);
+        }
+        row[x..x + L].copy_from_slice(&median9_lanes(p));
+        x += L;
+    }
+    row[0] = at(0);
+    for (x, o) in row.iter_mut().enumerate().skip(x) {
+        *o = at(x);
+    }
+}
+
+/// [`median9`] on `L` pixels at once (lane i of every input is one pixel's neighbourhood);
+/// the nine rows are separate borrows so the compiler sees they do not alias and vectorises
+/// each compare-exchange.
+#[inline(always)]
+fn median9_lanes<const L: usize>(mut p: [[f32; L]; 9]) -> [f32; L] {
+    #[inline(always)]
+    fn cx<const L: usize>(a: &mut [f32; L], b: &mut [f32; L]) {
+        for k in 0..L {
+            let (x, y) = (a[k], b[k]);
+            a[k] = if x < y { x } else { y };
+            b[k] = if x < y { y } else { x };
+        }
+    }
+    let [p0, p1, p2, p3, p4, p5, p6, p7, p8] = &mut p;
+    cx(p1, p2);
+    cx(p4, p5);
+    cx(p7, p8);
+    cx(p0, p1);
+    cx(p3, p4);
+    cx(p6, p7);
+    cx(p1, p2);
+    cx(p4, p5);
+    cx(p7, p8);
+    cx(p0, p3);
+    cx(p5, p8);
+    cx(p4, p7);
+    cx(p3, p6);
+    cx(p1, p4);
+    cx(p2, p5);
+    cx(p4, p7);
+    cx(p4, p2);
+    cx(p6, p4);
+    cx(p4, p2);
+    *p4
 }
 
 #[cfg(test)]
@@ -673,6 +804,48 @@ mod tests {
                 .all(|(p, q)| p == q || (p.is_nan() && q.is_nan()))
         };
         assert!(same(&a.0, &g.0) && same(&a.1, &g.1) && same(&a.2, &g.2));
+    }
+
+    #[test]
+    fn vector_median_equals_the_scalar_one() {
+        // A 37x5 map with repeated values: the 8-lane interior and the scalar borders agree
+        // with the per-pixel network everywhere.
+        let (w, h) = (37, 5);
+        let mut rng = 3u32;
+        let d: Vec<f32> = (0..w * h)
+            .map(|_| {
+                rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                ((rng >> 24) % 9) as f32 * 0.5
+            })
+            .collect();
+        let got = median3(&d, w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let at = |dx: isize, dy: isize| {
+                    let xx = (x as isize + dx).clamp(0, w as isize - 1) as usize;
+                    let yy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+                    d[yy * w + xx]
+                };
+                let want = median9(std::array::from_fn(|k| {
+                    at(k as isize % 3 - 1, k as isize / 3 - 1)
+                }));
+                assert_eq!(got[y * w + x], want, "({x}, {y})");
+            }
+        }
+    }
+
+    #[test]
+    fn sorting_network_sorts() {
+        let mut rng = 5u32;
+        for _ in 0..2000 {
+            let v: [f32; 8] = std::array::from_fn(|_| {
+                rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                ((rng >> 20) % 50) as f32
+            });
+            let mut want = v;
+            want.sort_by(f32::total_cmp);
+            assert_eq!(sort8(v), want);
+        }
     }
 
     #[test]
