@@ -313,6 +313,114 @@ fn sum_any(
     sum4(a, b, c, d, out)
 }
 
+/// The vertical and both diagonal paths of one row with AVX2: each pixel's costs are loaded
+/// once for its three steps, and the row's bounds are checked once up front rather than per
+/// access.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn vertical_avx2(
+    crow: &[[u8; K]],
+    o: &[u16],
+    op: &[u16],
+    g: &[u8],
+    gp: &[u8],
+    lut: &[u8; 256],
+    p1: u8,
+    prev: [&[[u8; STATE]]; 3],
+    prev_min: [&[u8]; 3],
+    cur: [&mut [[u8; STATE]]; 3],
+    cur_min: [&mut [u8]; 3],
+) {
+    use std::arch::x86_64::*;
+    const { assert!(K == 32) };
+    let w = crow.len();
+    let [pv, pa, pb] = prev;
+    let [pvm, pam, pbm] = prev_min;
+    let [cv, ca, cb] = cur;
+    let [cvm, cam, cbm] = cur_min;
+    assert!(o.len() == w && op.len() == w && g.len() == w && gp.len() == w);
+    assert!(pv.len() == w && pa.len() == w && pb.len() == w);
+    assert!(pvm.len() == w && pam.len() == w && pbm.len() == w);
+    assert!(cv.len() == w && ca.len() == w && cb.len() == w);
+    assert!(cvm.len() == w && cam.len() == w && cbm.len() == w);
+    let empty = fresh_state();
+    // SAFETY (whole block): every index below is < w, the length of every slice (asserted);
+    // state loads stay inside STATE bytes (see `window_start`); AVX2 is enabled here and
+    // checked by the caller.
+    unsafe {
+        let p1v = _mm256_set1_epi8(p1 as i8);
+        // One step from state `q` (band start `oq`, minimum `mq`) with cost `c` and P2 `p2`;
+        // writes `out` and returns its minimum.
+        let step =
+            |c: __m256i, ox: i32, q: *const u8, oq: i32, mq: u8, p2: u8, out: *mut u8| -> u8 {
+                let pp = q.add(window_start(ox - oq));
+                let lo = _mm256_loadu_si256(pp as *const __m256i);
+                let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
+                let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
+                let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
+                let jump = _mm256_set1_epi8(mq.saturating_add(p2) as i8);
+                let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
+                let v = _mm256_add_epi8(c, _mm256_sub_epi8(best, _mm256_set1_epi8(mq as i8)));
+                _mm256_storeu_si256(out.add(MID) as *mut __m256i, v);
+                let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+                let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
+                _mm_extract_epi16::<0>(_mm_minpos_epu16(_mm_cvtepu8_epi16(r))) as u8
+            };
+        let p2 = |a: u8, b: u8| *lut.get_unchecked(a.abs_diff(b) as usize);
+        for x in 0..w {
+            let c = _mm256_loadu_si256(crow.get_unchecked(x).as_ptr() as *const __m256i);
+            let ox = *o.get_unchecked(x) as i32;
+            let gx = *g.get_unchecked(x);
+            *cvm.get_unchecked_mut(x) = step(
+                c,
+                ox,
+                pv.get_unchecked(x).as_ptr(),
+                *op.get_unchecked(x) as i32,
+                *pvm.get_unchecked(x),
+                p2(gx, *gp.get_unchecked(x)),
+                cv.get_unchecked_mut(x).as_mut_ptr(),
+            );
+            let (qa, oa, ma) = if x == 0 {
+                (empty.as_ptr(), ox, 0)
+            } else {
+                (
+                    pa.get_unchecked(x - 1).as_ptr(),
+                    *op.get_unchecked(x - 1) as i32,
+                    *pam.get_unchecked(x - 1),
+                )
+            };
+            *cam.get_unchecked_mut(x) = step(
+                c,
+                ox,
+                qa,
+                oa,
+                ma,
+                p2(gx, *gp.get_unchecked(x.saturating_sub(1))),
+                ca.get_unchecked_mut(x).as_mut_ptr(),
+            );
+            let (qb, ob, mb) = if x + 1 == w {
+                (empty.as_ptr(), ox, 0)
+            } else {
+                (
+                    pb.get_unchecked(x + 1).as_ptr(),
+                    *op.get_unchecked(x + 1) as i32,
+                    *pbm.get_unchecked(x + 1),
+                )
+            };
+            *cbm.get_unchecked_mut(x) = step(
+                c,
+                ox,
+                qb,
+                ob,
+                mb,
+                p2(gx, *gp.get_unchecked((x + 1).min(w - 1))),
+                cb.get_unchecked_mut(x).as_mut_ptr(),
+            );
+        }
+    }
+}
+
 /// The horizontal path of one row with AVX2, and the sum of the four paths per pixel. The
 /// previous pixel's costs stay in a register: reloading them from memory right after storing
 /// them, one byte off, would stall on every pixel (the store cannot be forwarded to a load it
@@ -545,6 +653,24 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
             let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
             (cv_min[x], ca_min[x], cb_min[x]) = (m, m, m);
         }
+    } else if cfg!(target_arch = "x86_64") && avx2 {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: only with AVX2, which the CPU reports.
+        unsafe {
+            vertical_avx2(
+                crow,
+                o,
+                op,
+                g,
+                gp,
+                &lut,
+                p1,
+                [pv, pa, pb],
+                [pv_min, pa_min, pb_min],
+                [cv, ca, cb],
+                [cv_min, ca_min, cb_min],
+            )
+        };
     } else {
         for x in 0..w {
             let c = &crow[x];
@@ -1377,6 +1503,40 @@ mod tests {
                     > w / 2
             );
         }
+    }
+
+    #[test]
+    fn one_band_from_zero_is_full_range_sgm() {
+        // With K disparities and every band at 0 the band code is full-range SGM: the same
+        // WTA outputs as crate::sgm + crate::post on the same cost volume.
+        let (w, h) = (45, 11);
+        let mut seed = 13u64;
+        let cost: Vec<u8> = (0..w * h * K)
+            .map(|_| (lcg(&mut seed) % 63) as u8)
+            .collect();
+        let guide: Vec<u8> = (0..w * h).map(|_| lcg(&mut seed) as u8).collect();
+        let off = vec![0u16; w * h];
+        let dims = Dims { w, h, d: K };
+        let pen = Penalties {
+            p1: 10,
+            p2: 120,
+            p2_gamma: 16,
+        };
+        let (f, b) = crate::sgm::aggregate(&cost, &guide, dims, pen);
+        let want = crate::post::winner_take_all(&f, &b, w, h, K, 0.05);
+        let input = PassInput {
+            cost: &cost,
+            off: &off,
+            guide: &guide,
+            dims,
+            pen,
+        };
+        let (mut vol, mut got) = (Vec::new(), crate::post::Wta::default());
+        aggregate_wta(&input, 0.05, &mut vol, &mut got);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&want.left), bits(&got.left));
+        assert_eq!(bits(&want.right), bits(&got.right));
+        assert_eq!(bits(&want.margin), bits(&got.margin));
     }
 
     #[test]

@@ -286,6 +286,15 @@ impl Matcher {
             p2_gamma: cfg.p2_gamma,
         };
         let banded = cfg.pyramid && dc >= 2 * band::K && w >= 64 && h >= 64;
+        // A range of exactly one band (the coarse level at 64 disparities) runs on the band
+        // kernels with every band starting at 0: the same costs and the same result as the
+        // full-range code, with the faster fused passes.
+        let one_band = !banded && dc == band::K;
+        if one_band {
+            self.offsets.clear();
+            self.offsets.resize(w * h, 0);
+        }
+        let band_path = banded || one_band;
         let mut t = Timings::default();
         let ms = |a: Instant| a.elapsed().as_secs_f64() * 1e3;
         let t0 = Instant::now();
@@ -319,7 +328,7 @@ impl Matcher {
         );
         t.census_ms = ms(t1);
         let t2 = Instant::now();
-        if banded {
+        if band_path {
             band::cost_volume_into(
                 &self.census_l,
                 &self.census_r,
@@ -333,7 +342,7 @@ impl Matcher {
         }
         t.cost_ms = ms(t2);
         let t3 = Instant::now();
-        if banded {
+        if band_path {
             // Aggregation and WTA in one (band::aggregate_wta); timed as aggregation.
             let input = band::PassInput {
                 cost: &self.cost,
@@ -361,7 +370,7 @@ impl Matcher {
         }
         t.aggregate_ms = ms(t3);
         let t4 = Instant::now();
-        if !banded {
+        if !band_path {
             post::winner_take_all_into(
                 &self.fwd,
                 &self.bwd,
