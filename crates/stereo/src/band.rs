@@ -1076,6 +1076,7 @@ impl RightWindow {
 
     /// Moves the window to start at column `at`.
     #[target_feature(enable = "avx2")]
+    #[inline]
     fn place(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
         use std::arch::x86_64::*;
         if self.open && at == self.at {
@@ -1120,6 +1121,7 @@ impl RightWindow {
 
     /// Writes the window back to memory.
     #[target_feature(enable = "avx2")]
+    #[inline]
     fn flush(&mut self, best_r: &mut [u16], d_r: &mut [u16]) {
         use std::arch::x86_64::*;
         if !self.open {
@@ -1140,6 +1142,7 @@ impl RightWindow {
 
     /// [`right_window`] on the window: slot `j` takes band index `K − 1 − j`.
     #[target_feature(enable = "avx2")]
+    #[inline]
     fn update(&mut self, s: &[u16; K], o: usize) {
         use std::arch::x86_64::*;
         let lane = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
@@ -1199,6 +1202,16 @@ fn wta_row_with(
     let mut win = avx2.then(|| unsafe { RightWindow::new() });
     for x in 0..w {
         let (fo, bo) = (&f[x * K..(x + 1) * K], &b[x * K..(x + 1) * K]);
+        // The other pass's row comes from memory (it was written long before): fetch ahead.
+        #[cfg(target_arch = "x86_64")]
+        if let Some(ahead) = b.get((x + 8) * K..(x + 8) * K + K) {
+            use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+            // SAFETY: a prefetch of an address inside `b`; it has no effect on memory.
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(ahead.as_ptr() as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(ahead.as_ptr().add(K / 2) as *const i8);
+            }
+        }
         let o = off[x] as usize;
         // Band indices that keep x − d inside the image.
         let valid = K.min((x + 1).saturating_sub(o));

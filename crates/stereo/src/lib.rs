@@ -41,8 +41,14 @@ pub struct SgmConfig {
     pub speckle_size: usize,
     /// Neighbours within this many pixels of disparity belong to one region.
     pub speckle_diff: f32,
-    /// Apply a 3x3 median after filling.
+    /// Apply a 3x3 median after filling (superseded by `weighted_median`; off by default).
     pub median: bool,
+    /// Image-guided weighted median after filling (`post::weighted_median`): moves disparity
+    /// edges onto image edges, undoing the fattening of the census window. At both levels of
+    /// the coarse-to-fine scheme.
+    pub weighted_median: bool,
+    /// Intensity scale of its weights, grey levels: a neighbour weighs 1 / (1 + (ΔI/σ)²).
+    pub wm_sigma: f32,
     /// Slanted-plane refinement over superpixels (module `refine`).
     pub refine: bool,
     /// Superpixel side for the refinement, pixels.
@@ -64,7 +70,9 @@ impl Default for SgmConfig {
             lr_tolerance: 1.0,
             speckle_size: 100,
             speckle_diff: 1.0,
-            median: true,
+            median: false,
+            weighted_median: true,
+            wm_sigma: 20.0,
             refine: false,
             segment_px: 16,
             pyramid: true,
@@ -435,13 +443,18 @@ impl Matcher {
         t.refine_ms = ms(t7);
         let t8 = Instant::now();
         // The map handed out is the only fresh allocation, besides the confidence.
-        let disp = if cfg.median {
+        let mut disp = if cfg.median {
             let mut out = vec![0.0f32; w * h];
             post::median3_into(disp, w, h, &mut out);
             out
         } else {
             disp.clone()
         };
+        if cfg.weighted_median {
+            let mut out = vec![0.0f32; w * h];
+            post::weighted_median(&disp, left.as_raw(), w, h, cfg.wm_sigma, &mut out);
+            disp = out;
+        }
         t.median_ms = ms(t8);
         t.post_ms = ms(t5);
         t.total_ms = ms(t0);

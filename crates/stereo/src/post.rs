@@ -725,6 +725,238 @@ fn median9_lanes<const L: usize>(mut p: [[f32; L]; 9]) -> [f32; L] {
     *p4
 }
 
+/// Separable image-guided weighted median (radius 4): a horizontal 9-tap pass, then a
+/// vertical one. Each pixel takes the weighted median of the 9 disparities on its row (then
+/// column) segment, a neighbour weighing `1 / (1 + (ΔI / sigma)²)` by its intensity difference
+/// to the pixel — the edge-preserving filter of Ma et al. 2013 ("Constant time weighted median
+/// filtering for stereo matching and beyond"), split into two 1-D passes so that it costs a
+/// sorting network per pixel. A matching window that straddles an edge spreads the nearer
+/// surface over the farther one ("fattening"); the pixels it wrongly claimed look like the far
+/// side, so their weights side with it.
+pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32, out: &mut [f32]) {
+    let mut tmp = vec![0.0f32; w * h];
+    let inv = 1.0 / sigma;
+    let grey: Vec<f32> = img.par_iter().map(|&v| v as f32).collect();
+    // Horizontal: rows are padded by edge replication so every pixel has 9 taps.
+    tmp.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
+        let pad = |src: &[f32]| -> Vec<f32> {
+            let mut p = Vec::with_capacity(w + 8);
+            p.extend(std::iter::repeat_n(src[0], 4));
+            p.extend_from_slice(src);
+            p.extend(std::iter::repeat_n(src[w - 1], 4));
+            p
+        };
+        let (d, g) = (
+            pad(&disp[y * w..(y + 1) * w]),
+            pad(&grey[y * w..(y + 1) * w]),
+        );
+        let dt: [&[f32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
+        let gt: [&[f32]; 9] = std::array::from_fn(|k| &g[k..k + w]);
+        wm_row(dt, gt, &grey[y * w..(y + 1) * w], inv, orow);
+    });
+    // Vertical, on the horizontal result (rows clamped at the image edges).
+    out.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
+        let rows: [usize; 9] = std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
+        let dt: [&[f32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
+        let gt: [&[f32]; 9] = std::array::from_fn(|k| &grey[rows[k] * w..(rows[k] + 1) * w]);
+        wm_row(dt, gt, &grey[y * w..(y + 1) * w], inv, orow);
+    });
+}
+
+/// One row of the 9-tap weighted median: `dt[k][x]` and `gt[k][x]` are tap k's disparity and
+/// intensity for pixel x, `g[x]` the pixel's own intensity.
+fn wm_row(dt: [&[f32]; 9], gt: [&[f32]; 9], g: &[f32], inv: f32, orow: &mut [f32]) {
+    const L: usize = 8;
+    let w = orow.len();
+    assert!(g.len() == w && dt.iter().chain(&gt).all(|t| t.len() == w));
+    let mut x = 0;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        while x + L <= w {
+            // SAFETY: AVX2 is present; x + 8 <= w, the length of every slice (asserted).
+            unsafe { wm8_avx2(&dt, &gt, g, inv, x, orow) };
+            x += L;
+        }
+    }
+    while x + L <= w {
+        let mut d = [[0.0f32; L]; 9];
+        let mut wt = [[0.0f32; L]; 9];
+        for k in 0..9 {
+            for l in 0..L {
+                let t = (gt[k][x + l] - g[x + l]) * inv;
+                d[k][l] = dt[k][x + l];
+                wt[k][l] = 1.0 / (1.0 + t * t);
+            }
+        }
+        orow[x..x + L].copy_from_slice(&weighted_median9_lanes(d, wt));
+        x += L;
+    }
+    // The last few pixels, one lane each.
+    for x in x..w {
+        let d: [[f32; 1]; 9] = std::array::from_fn(|k| [dt[k][x]]);
+        let wt: [[f32; 1]; 9] = std::array::from_fn(|k| {
+            let t = (gt[k][x] - g[x]) * inv;
+            [1.0 / (1.0 + t * t)]
+        });
+        orow[x] = weighted_median9_lanes(d, wt)[0];
+    }
+}
+
+/// [`weighted_median9_lanes`] for pixels `x .. x + 8` with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn wm8_avx2(
+    dt: &[&[f32]; 9],
+    gt: &[&[f32]; 9],
+    g: &[f32],
+    inv: f32,
+    x: usize,
+    orow: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    // SAFETY (whole block): the caller guarantees x + 8 <= the length of every slice.
+    unsafe {
+        let gx = _mm256_loadu_ps(g.as_ptr().add(x));
+        let (one, invv) = (_mm256_set1_ps(1.0), _mm256_set1_ps(inv));
+        let mut d: [__m256; 9] = std::array::from_fn(|k| _mm256_loadu_ps(dt[k].as_ptr().add(x)));
+        let mut wt: [__m256; 9] = std::array::from_fn(|k| {
+            let t = _mm256_mul_ps(
+                _mm256_sub_ps(_mm256_loadu_ps(gt[k].as_ptr().add(x)), gx),
+                invv,
+            );
+            _mm256_div_ps(one, _mm256_add_ps(one, _mm256_mul_ps(t, t)))
+        });
+        for (i, j) in SORT9 {
+            let swap = _mm256_cmp_ps::<_CMP_GT_OQ>(d[i], d[j]);
+            let (a, b) = (d[i], d[j]);
+            d[i] = _mm256_blendv_ps(a, b, swap);
+            d[j] = _mm256_blendv_ps(b, a, swap);
+            let (u, v) = (wt[i], wt[j]);
+            wt[i] = _mm256_blendv_ps(u, v, swap);
+            wt[j] = _mm256_blendv_ps(v, u, swap);
+        }
+        let total = wt
+            .iter()
+            .fold(_mm256_setzero_ps(), |s, &v| _mm256_add_ps(s, v));
+        let half = _mm256_mul_ps(total, _mm256_set1_ps(0.5));
+        let mut acc = _mm256_setzero_ps();
+        let mut out = d[8];
+        let mut found = _mm256_setzero_ps();
+        for i in 0..9 {
+            acc = _mm256_add_ps(acc, wt[i]);
+            let hit = _mm256_andnot_ps(found, _mm256_cmp_ps::<_CMP_GE_OQ>(acc, half));
+            out = _mm256_blendv_ps(out, d[i], hit);
+            found = _mm256_or_ps(found, hit);
+        }
+        _mm256_storeu_ps(orow.as_mut_ptr().add(x), out);
+    }
+}
+
+/// The 25-comparator sorting network for 9 inputs (Floyd; optimal size).
+const SORT9: [(usize, usize); 25] = [
+    (0, 1),
+    (3, 4),
+    (6, 7),
+    (1, 2),
+    (4, 5),
+    (7, 8),
+    (0, 1),
+    (3, 4),
+    (6, 7),
+    (0, 3),
+    (3, 6),
+    (0, 3),
+    (1, 4),
+    (4, 7),
+    (1, 4),
+    (2, 5),
+    (5, 8),
+    (2, 5),
+    (1, 3),
+    (5, 7),
+    (2, 6),
+    (4, 6),
+    (2, 4),
+    (2, 3),
+    (5, 6),
+];
+
+/// Weighted median of 9 (value, weight) pairs per lane: sort by value, then the first value
+/// whose cumulative weight reaches half the total.
+#[inline(always)]
+fn weighted_median9_lanes<const L: usize>(mut d: [[f32; L]; 9], mut wt: [[f32; L]; 9]) -> [f32; L] {
+    // Separate borrows per row, so the compiler sees no aliasing and keeps rows in registers.
+    #[inline(always)]
+    fn cx<const L: usize>(
+        a: &mut [f32; L],
+        b: &mut [f32; L],
+        wa: &mut [f32; L],
+        wb: &mut [f32; L],
+    ) {
+        for k in 0..L {
+            let swap = a[k] > b[k];
+            let (x, y, u, v) = (a[k], b[k], wa[k], wb[k]);
+            a[k] = if swap { y } else { x };
+            b[k] = if swap { x } else { y };
+            wa[k] = if swap { v } else { u };
+            wb[k] = if swap { u } else { v };
+        }
+    }
+    {
+        let [d0, d1, d2, d3, d4, d5, d6, d7, d8] = &mut d;
+        let [w0, w1, w2, w3, w4, w5, w6, w7, w8] = &mut wt;
+        macro_rules! net {
+            ($(($a:ident, $b:ident, $wa:ident, $wb:ident)),*) => { $( cx($a, $b, $wa, $wb); )* };
+        }
+        // SORT9, pair by pair.
+        net!(
+            (d0, d1, w0, w1),
+            (d3, d4, w3, w4),
+            (d6, d7, w6, w7),
+            (d1, d2, w1, w2),
+            (d4, d5, w4, w5),
+            (d7, d8, w7, w8),
+            (d0, d1, w0, w1),
+            (d3, d4, w3, w4),
+            (d6, d7, w6, w7),
+            (d0, d3, w0, w3),
+            (d3, d6, w3, w6),
+            (d0, d3, w0, w3),
+            (d1, d4, w1, w4),
+            (d4, d7, w4, w7),
+            (d1, d4, w1, w4),
+            (d2, d5, w2, w5),
+            (d5, d8, w5, w8),
+            (d2, d5, w2, w5),
+            (d1, d3, w1, w3),
+            (d5, d7, w5, w7),
+            (d2, d6, w2, w6),
+            (d4, d6, w4, w6),
+            (d2, d4, w2, w4),
+            (d2, d3, w2, w3),
+            (d5, d6, w5, w6)
+        );
+    }
+    let mut total = [0.0f32; L];
+    for row in &wt {
+        for k in 0..L {
+            total[k] += row[k];
+        }
+    }
+    let mut acc = [0.0f32; L];
+    let mut out = d[8];
+    let mut found = [false; L];
+    for i in 0..9 {
+        for k in 0..L {
+            acc[k] += wt[i][k];
+            let hit = !found[k] && acc[k] >= 0.5 * total[k];
+            out[k] = if hit { d[i][k] } else { out[k] };
+            found[k] |= hit;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -832,6 +1064,76 @@ mod tests {
                 assert_eq!(got[y * w + x], want, "({x}, {y})");
             }
         }
+    }
+
+    #[test]
+    fn nine_input_network_sorts_every_binary_input() {
+        // The 0-1 principle: a comparator network that sorts all 2^9 binary inputs sorts
+        // every input.
+        for bits in 0u32..512 {
+            let mut v: [u8; 9] = std::array::from_fn(|i| ((bits >> i) & 1) as u8);
+            for (i, j) in SORT9 {
+                if v[i] > v[j] {
+                    v.swap(i, j);
+                }
+            }
+            assert!(v.windows(2).all(|p| p[0] <= p[1]), "{bits:09b}");
+        }
+    }
+
+    #[test]
+    fn weighted_median_moves_a_fattened_edge_to_the_image_edge() {
+        // Image: dark (50) left of column 20, bright (200) from it. Disparity: 30 (near) from
+        // column 18 — two pixels of the dark side claimed by the near surface, as a matching
+        // window straddling the edge does — and 10 left of it. Column 19's 9 taps (15..=23):
+        // 10 at 15, 16, 17 (dark, weight 1 each: 3), 30 at 18, 19 (dark: 2) and 20..=23
+        // (bright, 1 / (1 + (150/20)²) = 0.0174 each: 0.07); 3 of 5.07 is more than half, so 10.
+        // Column 18 likewise (4 against 2.05). Columns 20 on keep 30 (their dark taps are
+        // outweighed by at least five bright ones). Every row is the same, so the vertical pass
+        // changes nothing.
+        let (w, h) = (40, 12);
+        let img: Vec<u8> = (0..w * h)
+            .map(|p| if p % w < 20 { 50 } else { 200 })
+            .collect();
+        let disp: Vec<f32> = (0..w * h)
+            .map(|p| if p % w < 18 { 10.0 } else { 30.0 })
+            .collect();
+        let mut out = vec![0.0; w * h];
+        weighted_median(&disp, &img, w, h, 20.0, &mut out);
+        for y in 0..h {
+            for x in 0..w {
+                let want = if x < 20 { 10.0 } else { 30.0 };
+                assert_eq!(out[y * w + x], want, "({x}, {y})");
+            }
+        }
+        // Without an intensity edge all weights are 1 and the filter is a plain 9-tap median
+        // per pass: a 5-pixel strip is the majority of its own pixels' windows and stays.
+        let flat = vec![100u8; w * h];
+        let wide: Vec<f32> = (0..w * h)
+            .map(|p| {
+                if (10..15).contains(&(p % w)) {
+                    30.0
+                } else {
+                    10.0
+                }
+            })
+            .collect();
+        weighted_median(&wide, &flat, w, h, 20.0, &mut out);
+        assert_eq!(out[5 * w + 12], 30.0);
+        assert_eq!(out[5 * w + 5], 10.0);
+    }
+
+    #[test]
+    fn weighted_median_by_hand() {
+        // Values 1..9 with weight 1 except value 9, which weighs 10: total 18, half 9; the
+        // cumulative weight reaches 9 first at value 9 (8 + 10 = 18 >= 9 at the ninth value;
+        // 8 < 9 before it).
+        let d: [[f32; 1]; 9] = std::array::from_fn(|i| [(9 - i) as f32]);
+        let mut wt = [[1.0f32; 1]; 9];
+        wt[0] = [10.0];
+        assert_eq!(weighted_median9_lanes(d, wt), [9.0]);
+        // Equal weights: the plain median, 5.
+        assert_eq!(weighted_median9_lanes(d, [[1.0; 1]; 9]), [5.0]);
     }
 
     #[test]
