@@ -214,6 +214,12 @@ fn check_config(cfg: &SgmConfig) -> Result<(), StereoError> {
             cfg.max_disparity
         )));
     }
+    if !(cfg.wm_sigma.is_finite() && cfg.wm_sigma > 0.0) {
+        return Err(StereoError::Config(format!(
+            "wm_sigma must be a positive number of grey levels, got {}",
+            cfg.wm_sigma
+        )));
+    }
     if cfg.p1 == 0 || cfg.p2 < cfg.p1 || cfg.p2 > sgm::MAX_P2 {
         return Err(StereoError::Config(format!(
             "need 0 < p1 <= p2 <= 190 (path costs are u8), got p1 {} p2 {}",

@@ -733,126 +733,98 @@ fn median9_lanes<const L: usize>(mut p: [[f32; L]; 9]) -> [f32; L] {
 /// sorting network per pixel. A matching window that straddles an edge spreads the nearer
 /// surface over the farther one ("fattening"); the pixels it wrongly claimed look like the far
 /// side, so their weights side with it.
+///
+/// Each tap is one u32 key, disparity (fixed point, `scale` steps per pixel) in the high half
+/// and weight (16 bits) in the low half, so sorting by key sorts by disparity and a
+/// compare-exchange is a min and a max. The fixed point costs under 1/2000 px at 64
+/// disparities.
 pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32, out: &mut [f32]) {
-    let mut tmp = vec![0.0f32; w * h];
-    let inv = 1.0 / sigma;
-    let grey: Vec<f32> = img.par_iter().map(|&v| v as f32).collect();
-    // Horizontal: rows are padded by edge replication so every pixel has 9 taps.
-    tmp.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
-        let pad = |src: &[f32]| -> Vec<f32> {
-            let mut p = Vec::with_capacity(w + 8);
-            p.extend(std::iter::repeat_n(src[0], 4));
-            p.extend_from_slice(src);
-            p.extend(std::iter::repeat_n(src[w - 1], 4));
-            p
-        };
-        let (d, g) = (
-            pad(&disp[y * w..(y + 1) * w]),
-            pad(&grey[y * w..(y + 1) * w]),
+    // Working memory kept per thread (fresh memory would be page-faulted in every call).
+    thread_local! {
+        static KEYS: std::cell::RefCell<(Vec<u32>, Vec<u32>)> =
+            const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    }
+    let top = disp.iter().copied().fold(0.0f32, f32::max);
+    let scale = (65535.0 / (top + 1.0)).floor().max(1.0);
+    KEYS.with_borrow_mut(|(dq, tmp)| {
+        // Fixed-point disparity, shifted into the key's high half.
+        dq.clear();
+        dq.par_extend(
+            disp.par_iter()
+                .map(|&d| ((d.max(0.0) * scale + 0.5) as u32).min(65535) << 16),
         );
-        let dt: [&[f32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
-        let gt: [&[f32]; 9] = std::array::from_fn(|k| &g[k..k + w]);
-        wm_row(dt, gt, &grey[y * w..(y + 1) * w], inv, orow);
-    });
-    // Vertical, on the horizontal result (rows clamped at the image edges).
-    out.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
-        let rows: [usize; 9] = std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
-        let dt: [&[f32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
-        let gt: [&[f32]; 9] = std::array::from_fn(|k| &grey[rows[k] * w..(rows[k] + 1) * w]);
-        wm_row(dt, gt, &grey[y * w..(y + 1) * w], inv, orow);
+        tmp.clear();
+        tmp.resize(w * h, 0);
+        // Horizontal: rows are padded by edge replication so every pixel has 9 taps.
+        tmp.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
+            let mut d = Vec::with_capacity(w + 8);
+            let mut g = Vec::with_capacity(w + 8);
+            let (dr, gr) = (&dq[y * w..(y + 1) * w], &img[y * w..(y + 1) * w]);
+            d.extend(std::iter::repeat_n(dr[0], 4));
+            d.extend_from_slice(dr);
+            d.extend(std::iter::repeat_n(dr[w - 1], 4));
+            g.extend(std::iter::repeat_n(gr[0], 4));
+            g.extend_from_slice(gr);
+            g.extend(std::iter::repeat_n(gr[w - 1], 4));
+            let dt: [&[u32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
+            let gt: [&[u8]; 9] = std::array::from_fn(|k| &g[k..k + w]);
+            wm_row(dt, gt, gr, sigma, orow);
+        });
+        // Vertical, on the horizontal result (rows clamped at the image edges).
+        let tmp: &[u32] = tmp;
+        out.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
+            let rows: [usize; 9] = std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
+            let dt: [&[u32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
+            let gt: [&[u8]; 9] = std::array::from_fn(|k| &img[rows[k] * w..(rows[k] + 1) * w]);
+            let mut keys = vec![0u32; w];
+            wm_row(dt, gt, &img[y * w..(y + 1) * w], sigma, &mut keys);
+            for (o, k) in orow.iter_mut().zip(keys) {
+                *o = (k >> 16) as f32 / scale;
+            }
+        });
     });
 }
 
-/// One row of the 9-tap weighted median: `dt[k][x]` and `gt[k][x]` are tap k's disparity and
-/// intensity for pixel x, `g[x]` the pixel's own intensity.
-fn wm_row(dt: [&[f32]; 9], gt: [&[f32]; 9], g: &[f32], inv: f32, orow: &mut [f32]) {
+/// One row of the 9-tap weighted median: `dt[k][x]` is tap k's disparity key (high half) for
+/// pixel x and `gt[k][x]` its intensity, `g[x]` the pixel's own; writes the median's key. The
+/// weight, 65535 / (1 + (ΔI/σ)²) truncated, is computed in f32 lanes.
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn wm_row(dt: [&[u32]; 9], gt: [&[u8]; 9], g: &[u8], sigma: f32, orow: &mut [u32]) {
     const L: usize = 8;
     let w = orow.len();
-    assert!(g.len() == w && dt.iter().chain(&gt).all(|t| t.len() == w));
+    assert!(g.len() == w && dt.iter().all(|t| t.len() == w) && gt.iter().all(|t| t.len() == w));
+    let weight = |a: u8, b: u8| -> u32 {
+        let t = a.abs_diff(b) as f32 / sigma;
+        let v = 65535.0 / (1.0 + t * t);
+        // SAFETY: after max/min (which also map NaN to 0) v is in [0, 65535], so the
+        // conversion is an exact truncation. `as` would saturate lane by lane and stop this
+        // loop vectorising.
+        unsafe { v.max(0.0).min(65535.0).to_int_unchecked::<i32>() as u32 }
+    };
     let mut x = 0;
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        while x + L <= w {
-            // SAFETY: AVX2 is present; x + 8 <= w, the length of every slice (asserted).
-            unsafe { wm8_avx2(&dt, &gt, g, inv, x, orow) };
-            x += L;
-        }
-    }
     while x + L <= w {
-        let mut d = [[0.0f32; L]; 9];
-        let mut wt = [[0.0f32; L]; 9];
+        let mut keys = [[0u32; L]; 9];
+        let gx: &[u8; L] = g[x..x + L].try_into().expect("L values");
         for k in 0..9 {
+            let dk: &[u32; L] = dt[k][x..x + L].try_into().expect("L values");
+            let gk: &[u8; L] = gt[k][x..x + L].try_into().expect("L values");
             for l in 0..L {
-                let t = (gt[k][x + l] - g[x + l]) * inv;
-                d[k][l] = dt[k][x + l];
-                wt[k][l] = 1.0 / (1.0 + t * t);
+                keys[k][l] = (dk[l] & 0xFFFF_0000) | weight(gx[l], gk[l]);
             }
         }
-        orow[x..x + L].copy_from_slice(&weighted_median9_lanes(d, wt));
+        orow[x..x + L].copy_from_slice(&weighted_median9_keys(keys));
         x += L;
     }
-    // The last few pixels, one lane each.
     for x in x..w {
-        let d: [[f32; 1]; 9] = std::array::from_fn(|k| [dt[k][x]]);
-        let wt: [[f32; 1]; 9] = std::array::from_fn(|k| {
-            let t = (gt[k][x] - g[x]) * inv;
-            [1.0 / (1.0 + t * t)]
-        });
-        orow[x] = weighted_median9_lanes(d, wt)[0];
+        let keys: [[u32; 1]; 9] =
+            std::array::from_fn(|k| [(dt[k][x] & 0xFFFF_0000) | weight(g[x], gt[k][x])]);
+        orow[x] = weighted_median9_keys(keys)[0];
     }
 }
 
-/// [`weighted_median9_lanes`] for pixels `x .. x + 8` with AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn wm8_avx2(
-    dt: &[&[f32]; 9],
-    gt: &[&[f32]; 9],
-    g: &[f32],
-    inv: f32,
-    x: usize,
-    orow: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    // SAFETY (whole block): the caller guarantees x + 8 <= the length of every slice.
-    unsafe {
-        let gx = _mm256_loadu_ps(g.as_ptr().add(x));
-        let (one, invv) = (_mm256_set1_ps(1.0), _mm256_set1_ps(inv));
-        let mut d: [__m256; 9] = std::array::from_fn(|k| _mm256_loadu_ps(dt[k].as_ptr().add(x)));
-        let mut wt: [__m256; 9] = std::array::from_fn(|k| {
-            let t = _mm256_mul_ps(
-                _mm256_sub_ps(_mm256_loadu_ps(gt[k].as_ptr().add(x)), gx),
-                invv,
-            );
-            _mm256_div_ps(one, _mm256_add_ps(one, _mm256_mul_ps(t, t)))
-        });
-        for (i, j) in SORT9 {
-            let swap = _mm256_cmp_ps::<_CMP_GT_OQ>(d[i], d[j]);
-            let (a, b) = (d[i], d[j]);
-            d[i] = _mm256_blendv_ps(a, b, swap);
-            d[j] = _mm256_blendv_ps(b, a, swap);
-            let (u, v) = (wt[i], wt[j]);
-            wt[i] = _mm256_blendv_ps(u, v, swap);
-            wt[j] = _mm256_blendv_ps(v, u, swap);
-        }
-        let total = wt
-            .iter()
-            .fold(_mm256_setzero_ps(), |s, &v| _mm256_add_ps(s, v));
-        let half = _mm256_mul_ps(total, _mm256_set1_ps(0.5));
-        let mut acc = _mm256_setzero_ps();
-        let mut out = d[8];
-        let mut found = _mm256_setzero_ps();
-        for i in 0..9 {
-            acc = _mm256_add_ps(acc, wt[i]);
-            let hit = _mm256_andnot_ps(found, _mm256_cmp_ps::<_CMP_GE_OQ>(acc, half));
-            out = _mm256_blendv_ps(out, d[i], hit);
-            found = _mm256_or_ps(found, hit);
-        }
-        _mm256_storeu_ps(orow.as_mut_ptr().add(x), out);
-    }
-}
-
-/// The 25-comparator sorting network for 9 inputs (Floyd; optimal size).
+/// The 25-comparator sorting network for 9 inputs (Floyd; optimal size), as used by
+/// [`weighted_median9_keys`] (written out there pair by pair).
+#[cfg(test)]
 const SORT9: [(usize, usize); 25] = [
     (0, 1),
     (3, 4),
@@ -881,77 +853,68 @@ const SORT9: [(usize, usize); 25] = [
     (5, 6),
 ];
 
-/// Weighted median of 9 (value, weight) pairs per lane: sort by value, then the first value
+/// Weighted median of 9 keys per lane (disparity high, weight low): sort, then the first key
 /// whose cumulative weight reaches half the total.
 #[inline(always)]
-fn weighted_median9_lanes<const L: usize>(mut d: [[f32; L]; 9], mut wt: [[f32; L]; 9]) -> [f32; L] {
-    // Separate borrows per row, so the compiler sees no aliasing and keeps rows in registers.
+fn weighted_median9_keys<const L: usize>(mut k: [[u32; L]; 9]) -> [u32; L] {
+    // Separate borrows per row, so the compiler sees no aliasing and vectorises each step.
     #[inline(always)]
-    fn cx<const L: usize>(
-        a: &mut [f32; L],
-        b: &mut [f32; L],
-        wa: &mut [f32; L],
-        wb: &mut [f32; L],
-    ) {
-        for k in 0..L {
-            let swap = a[k] > b[k];
-            let (x, y, u, v) = (a[k], b[k], wa[k], wb[k]);
-            a[k] = if swap { y } else { x };
-            b[k] = if swap { x } else { y };
-            wa[k] = if swap { v } else { u };
-            wb[k] = if swap { u } else { v };
+    fn cx<const L: usize>(a: &mut [u32; L], b: &mut [u32; L]) {
+        for i in 0..L {
+            let (x, y) = (a[i], b[i]);
+            a[i] = x.min(y);
+            b[i] = x.max(y);
         }
     }
     {
-        let [d0, d1, d2, d3, d4, d5, d6, d7, d8] = &mut d;
-        let [w0, w1, w2, w3, w4, w5, w6, w7, w8] = &mut wt;
+        let [k0, k1, k2, k3, k4, k5, k6, k7, k8] = &mut k;
         macro_rules! net {
-            ($(($a:ident, $b:ident, $wa:ident, $wb:ident)),*) => { $( cx($a, $b, $wa, $wb); )* };
+            ($(($a:ident, $b:ident)),*) => { $( cx($a, $b); )* };
         }
         // SORT9, pair by pair.
         net!(
-            (d0, d1, w0, w1),
-            (d3, d4, w3, w4),
-            (d6, d7, w6, w7),
-            (d1, d2, w1, w2),
-            (d4, d5, w4, w5),
-            (d7, d8, w7, w8),
-            (d0, d1, w0, w1),
-            (d3, d4, w3, w4),
-            (d6, d7, w6, w7),
-            (d0, d3, w0, w3),
-            (d3, d6, w3, w6),
-            (d0, d3, w0, w3),
-            (d1, d4, w1, w4),
-            (d4, d7, w4, w7),
-            (d1, d4, w1, w4),
-            (d2, d5, w2, w5),
-            (d5, d8, w5, w8),
-            (d2, d5, w2, w5),
-            (d1, d3, w1, w3),
-            (d5, d7, w5, w7),
-            (d2, d6, w2, w6),
-            (d4, d6, w4, w6),
-            (d2, d4, w2, w4),
-            (d2, d3, w2, w3),
-            (d5, d6, w5, w6)
+            (k0, k1),
+            (k3, k4),
+            (k6, k7),
+            (k1, k2),
+            (k4, k5),
+            (k7, k8),
+            (k0, k1),
+            (k3, k4),
+            (k6, k7),
+            (k0, k3),
+            (k3, k6),
+            (k0, k3),
+            (k1, k4),
+            (k4, k7),
+            (k1, k4),
+            (k2, k5),
+            (k5, k8),
+            (k2, k5),
+            (k1, k3),
+            (k5, k7),
+            (k2, k6),
+            (k4, k6),
+            (k2, k4),
+            (k2, k3),
+            (k5, k6)
         );
     }
-    let mut total = [0.0f32; L];
-    for row in &wt {
-        for k in 0..L {
-            total[k] += row[k];
+    let mut total = [0u32; L];
+    for row in &k {
+        for i in 0..L {
+            total[i] += row[i] & 0xFFFF;
         }
     }
-    let mut acc = [0.0f32; L];
-    let mut out = d[8];
+    let mut acc = [0u32; L];
+    let mut out = k[8];
     let mut found = [false; L];
-    for i in 0..9 {
-        for k in 0..L {
-            acc[k] += wt[i][k];
-            let hit = !found[k] && acc[k] >= 0.5 * total[k];
-            out[k] = if hit { d[i][k] } else { out[k] };
-            found[k] |= hit;
+    for row in &k {
+        for i in 0..L {
+            acc[i] += row[i] & 0xFFFF;
+            let hit = !found[i] && 2 * acc[i] >= total[i];
+            out[i] = if hit { row[i] } else { out[i] };
+            found[i] |= hit;
         }
     }
     out
@@ -1128,12 +1091,13 @@ mod tests {
         // Values 1..9 with weight 1 except value 9, which weighs 10: total 18, half 9; the
         // cumulative weight reaches 9 first at value 9 (8 + 10 = 18 >= 9 at the ninth value;
         // 8 < 9 before it).
-        let d: [[f32; 1]; 9] = std::array::from_fn(|i| [(9 - i) as f32]);
-        let mut wt = [[1.0f32; 1]; 9];
-        wt[0] = [10.0];
-        assert_eq!(weighted_median9_lanes(d, wt), [9.0]);
+        let key = |d: u32, w: u32| [(d << 16) | w];
+        let mut k: [[u32; 1]; 9] = std::array::from_fn(|i| key(9 - i as u32, 1));
+        k[0] = key(9, 10);
+        assert_eq!(weighted_median9_keys(k)[0] >> 16, 9);
         // Equal weights: the plain median, 5.
-        assert_eq!(weighted_median9_lanes(d, [[1.0; 1]; 9]), [5.0]);
+        let k: [[u32; 1]; 9] = std::array::from_fn(|i| key(9 - i as u32, 1));
+        assert_eq!(weighted_median9_keys(k)[0] >> 16, 5);
     }
 
     #[test]
