@@ -799,7 +799,10 @@ fn wm_row(dt: [&[u32]; 9], gt: [&[u8]; 9], g: &[u8], sigma: f32, orow: &mut [u32
         // SAFETY: after max/min (which also map NaN to 0) v is in [0, 65535], so the
         // conversion is an exact truncation. `as` would saturate lane by lane and stop this
         // loop vectorising.
-        unsafe { v.max(0.0).min(65535.0).to_int_unchecked::<i32>() as u32 }
+        #[allow(clippy::manual_clamp)] // clamp would keep a NaN (from sigma 0), max maps it to 0
+        unsafe {
+            v.max(0.0).min(65535.0).to_int_unchecked::<i32>() as u32
+        }
     };
     let mut x = 0;
     while x + L <= w {
