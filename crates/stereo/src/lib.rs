@@ -1,9 +1,11 @@
 //! deepfly-stereo: a translation pair → dense disparity (paper §3.1).
 //!
 //! Census 9x7 matching cost, semi-global aggregation over 8 paths (Hirschmüller 2008),
-//! winner-take-all with sub-pixel refinement and a uniqueness test, left-right consistency,
-//! speckle removal, and filling of every rejected pixel so the map is dense — the network needs
-//! a value at every pixel.
+//! coarse to fine (half size over the whole range, then full size over a 32-disparity band per
+//! pixel; module `band`), winner-take-all with sub-pixel refinement and a uniqueness test,
+//! left-right consistency, speckle removal, filling of every rejected pixel so the map is
+//! dense — the network needs a value at every pixel — and an image-guided weighted median
+//! that puts depth edges on image edges.
 
 pub mod band;
 pub mod census;
@@ -229,9 +231,9 @@ fn check_config(cfg: &SgmConfig) -> Result<(), StereoError> {
     Ok(())
 }
 
-/// Dense matching with its working memory kept between calls. The volumes (about 75 MB at
-/// 640x368x64) are allocated once: on these machines touching fresh memory costs more than the
-/// matching, so a flight loop keeps one `Matcher`.
+/// Dense matching with its working memory kept between calls. The volumes (about 30 MB at
+/// 640x368x64 coarse to fine, 75 MB over the full range) are allocated once: on these machines
+/// touching fresh memory costs more than the matching, so a flight loop keeps one `Matcher`.
 #[derive(Debug, Clone)]
 pub struct Matcher {
     cfg: SgmConfig,
