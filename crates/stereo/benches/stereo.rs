@@ -220,8 +220,8 @@ fn main() {
     if let Some(r) = rows.iter().find(|r| r.scene == "motorcycle_640x368") {
         let t = r.deepfly_stages_ms;
         md.push_str(&format!(
-            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (census {:.1}, cost {:.1}, aggregation {:.1}, WTA {:.1}, post {:.1} = LR + speckles {:.1}, fill {:.1}, median {:.1}; first call {:.1}); OpenCV {} ms, {} ms on one thread.\n\n",
-            r.deepfly_ms, t.census_ms, t.cost_ms, t.aggregate_ms, t.wta_ms, t.post_ms, t.lr_speckle_ms, t.fill_ms, t.median_ms, r.deepfly_first_call_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms)
+            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (coarse level {:.1}; full size: census {:.1}, band costs {:.1}, aggregation + WTA {:.1}, post {:.1} = LR + speckles {:.1}, fill {:.1}, weighted median {:.1}; first call {:.1}); OpenCV {} ms, {} ms on one thread.\n\n",
+            r.deepfly_ms, t.coarse_ms, t.census_ms, t.cost_ms, t.aggregate_ms + t.wta_ms, t.post_ms, t.lr_speckle_ms, t.fill_ms, t.median_ms, r.deepfly_first_call_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms)
         ));
     }
     // Peak memory of one whole `dfinfer disparity` process at 640x368x64 (VmHWM), when the

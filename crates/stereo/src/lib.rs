@@ -103,12 +103,14 @@ pub struct Timings {
     pub census_ms: f64,
     pub cost_ms: f64,
     pub aggregate_ms: f64,
+    /// Winner-take-all (0 where it runs inside the aggregation, as on the band path).
     pub wta_ms: f64,
     /// All of the following: LR check, speckles, filling, refinement, median.
     pub post_ms: f64,
     pub lr_speckle_ms: f64,
     pub fill_ms: f64,
     pub refine_ms: f64,
+    /// The 3x3 median and the weighted median.
     pub median_ms: f64,
     /// The half-resolution match (coarse to fine only; 0 otherwise).
     pub coarse_ms: f64,
