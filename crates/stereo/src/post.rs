@@ -484,11 +484,14 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
     // Holes row by row (the candidate table is in this order).
     let mut holes = Vec::new();
     let mut row_start = Vec::with_capacity(h + 1);
+    // Columns of the holes too (no division per hole later).
+    let mut hole_x = Vec::new();
     for (y, row) in disp.chunks_exact(w).enumerate() {
         row_start.push(holes.len());
         for (x, d) in row.iter().enumerate() {
             if d.is_nan() {
                 holes.push((y * w + x) as u32);
+                hole_x.push(x as u32);
             }
         }
     }
@@ -556,15 +559,16 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
         .collect();
     let values: Vec<f32> = holes
         .par_iter()
+        .zip(&hole_x)
         .enumerate()
-        .map(|(i, &p)| {
+        .map(|(i, (&p, &x))| {
             let p = p as usize;
             let c: [f32; 8] = std::array::from_fn(|k| sweeps[k][i]);
             // Near the left edge a surface whose disparity exceeds the column leaves the right
             // image, so it could not be matched: continue the nearest estimate on its right
             // (direction 1 sweeps right to left) rather than guess from the background.
             let right = c[1];
-            if !right.is_nan() && right >= (p % w) as f32 {
+            if !right.is_nan() && right >= x as f32 {
                 return right;
             }
             let n = c.iter().filter(|d| !d.is_nan()).count();
