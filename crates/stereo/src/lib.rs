@@ -35,7 +35,9 @@ pub struct SgmConfig {
     /// 0 = constant P2.
     pub p2_gamma: u16,
     /// Reject a match unless the best cost beats the best non-neighbouring disparity by this
-    /// fraction.
+    /// fraction; 0 = keep every match (the default: with the weighted median, ambiguous
+    /// matches do better kept than filled — shared scenes' bad-2 2.76 % at 0.05, 2.64 % at 0).
+    /// The margin is the `confidence` either way.
     pub uniqueness: f32,
     /// Left-right check tolerance, pixels.
     pub lr_tolerance: f32,
@@ -68,7 +70,7 @@ impl Default for SgmConfig {
             p1: 10,
             p2: 120,
             p2_gamma: 16,
-            uniqueness: 0.05,
+            uniqueness: 0.0,
             lr_tolerance: 1.0,
             speckle_size: 100,
             speckle_diff: 1.0,
