@@ -395,25 +395,108 @@ type SpeckleScratch = (Vec<bool>, Vec<(u32, u32)>, Vec<usize>);
 /// Removes connected regions (4-neighbours whose disparities differ by at most `max_diff`)
 /// smaller than `max_size` pixels: isolated blobs are usually wrong matches.
 pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
-    if max_size == 0 {
+    if max_size == 0 || w == 0 || h == 0 {
         return;
     }
-    // Flood fill from every unvisited estimate; positions travel as (x, y) so no division per
-    // pixel, and members are recorded only while the region is still small.
-    // Working memory kept per thread (fresh memory would be page-faulted in every call).
+    // The two halves of the image in parallel; regions that reach the rows where the halves
+    // meet may continue across and are settled afterwards from those rows. Working memory is
+    // kept per thread (fresh memory would be page-faulted in every call).
     thread_local! {
         static SCRATCH: std::cell::RefCell<SpeckleScratch> =
             const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
     }
-    SCRATCH.with_borrow_mut(|(seen, stack, members)| {
-        seen.clear();
-        seen.resize(w * h, false);
-        stack.clear();
-        members.clear();
-        speckles_with(disp, w, h, max_size, max_diff, seen, stack, members);
+    let with_scratch = |f: &mut dyn FnMut(&mut SpeckleScratch)| SCRATCH.with_borrow_mut(|s| f(s));
+    let m = h / 2;
+    {
+        let (top, bottom) = disp.split_at_mut(m * w);
+        let half = |d: &mut [f32], rows: usize, defer_first: bool, defer_last: bool| {
+            with_scratch(&mut |(seen, stack, members)| {
+                seen.clear();
+                seen.resize(w * rows, false);
+                stack.clear();
+                members.clear();
+                let edges = (defer_first, defer_last);
+                speckles_with(d, w, rows, max_size, max_diff, edges, seen, stack, members);
+            })
+        };
+        rayon::join(
+            || half(top, m, false, true),
+            || half(bottom, h - m, m > 0, false),
+        );
+    }
+    if m == 0 {
+        return;
+    }
+    // Regions through the seam: from every pixel of its two rows, a fill over the whole image
+    // that stops once the region is big enough to keep. A fill that meets a pixel an earlier
+    // fill visited is in that (big, kept) region too: small regions are removed when their
+    // fill ends, so nothing else similar stays marked.
+    thread_local! {
+        static MARKS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    MARKS.with_borrow_mut(|mark| {
+        with_scratch(&mut |(_, stack, members)| {
+            mark.clear();
+            mark.resize(w * h, 0);
+            let mut id = 0u32;
+            for start in (m - 1) * w..(m + 1).min(h) * w {
+                if mark[start] != 0 || disp[start].is_nan() {
+                    continue;
+                }
+                id += 1;
+                mark[start] = id;
+                stack.clear();
+                stack.push(((start % w) as u32, (start / w) as u32));
+                members.clear();
+                let mut big = false;
+                while let Some((x, y)) = stack.pop() {
+                    let (x, y) = (x as usize, y as usize);
+                    let p = y * w + x;
+                    members.push(p);
+                    if members.len() >= max_size {
+                        big = true;
+                        break;
+                    }
+                    let dp = disp[p];
+                    let mut visit = |q: usize, qx: usize, qy: usize| {
+                        if disp[q].is_nan() || (disp[q] - dp).abs() > max_diff {
+                            return;
+                        }
+                        if mark[q] == 0 {
+                            mark[q] = id;
+                            stack.push((qx as u32, qy as u32));
+                        } else if mark[q] != id {
+                            big = true;
+                        }
+                    };
+                    if x > 0 {
+                        visit(p - 1, x - 1, y);
+                    }
+                    if x + 1 < w {
+                        visit(p + 1, x + 1, y);
+                    }
+                    if y > 0 {
+                        visit(p - w, x, y - 1);
+                    }
+                    if y + 1 < h {
+                        visit(p + w, x, y + 1);
+                    }
+                    if big {
+                        break;
+                    }
+                }
+                if !big {
+                    for &p in members.iter() {
+                        disp[p] = NONE;
+                    }
+                }
+            }
+        })
     });
 }
 
+/// Flood fills over a `w` x `h` map, removing regions smaller than `max_size`, except those
+/// with a pixel on the first (`defer.0`) or last (`defer.1`) row, which are left for the caller.
 #[allow(clippy::too_many_arguments)]
 fn speckles_with(
     disp: &mut [f32],
@@ -421,6 +504,7 @@ fn speckles_with(
     h: usize,
     max_size: usize,
     max_diff: f32,
+    defer: (bool, bool),
     seen: &mut [bool],
     stack: &mut Vec<(u32, u32)>,
     members: &mut Vec<usize>,
@@ -435,6 +519,7 @@ fn speckles_with(
             stack.push((x0 as u32, y0 as u32));
             members.clear();
             let mut size = 0usize;
+            let mut deferred = false;
             while let Some((x, y)) = stack.pop() {
                 let (x, y) = (x as usize, y as usize);
                 let p = y * w + x;
@@ -442,6 +527,7 @@ fn speckles_with(
                 if size < max_size {
                     members.push(p);
                 }
+                deferred |= (defer.0 && y == 0) || (defer.1 && y + 1 == h);
                 let dp = disp[p];
                 let mut visit = |q: usize, qx: usize, qy: usize| {
                     if !seen[q] && !disp[q].is_nan() && (disp[q] - dp).abs() <= max_diff {
@@ -462,7 +548,7 @@ fn speckles_with(
                     visit(p + w, x, y + 1);
                 }
             }
-            if size < max_size {
+            if size < max_size && !deferred {
                 for &p in members.iter() {
                     disp[p] = NONE;
                 }
@@ -930,6 +1016,45 @@ fn weighted_median9_keys<const L: usize>(mut k: [[u32; L]; 9]) -> [u32; L] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The plain sequential flood fill, as reference for the two-half version.
+    fn speckles_reference(disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
+        let mut seen = vec![false; w * h];
+        let (mut stack, mut members) = (Vec::new(), Vec::new());
+        speckles_with(
+            disp,
+            w,
+            h,
+            max_size,
+            max_diff,
+            (false, false),
+            &mut seen,
+            &mut stack,
+            &mut members,
+        );
+    }
+
+    #[test]
+    fn speckles_in_halves_equal_the_sequential_fill() {
+        // Random blobs of a few values, with holes, so that many regions cross the middle.
+        let mut rng = 9u32;
+        for (w, h) in [(37, 24), (50, 7), (13, 2), (8, 1), (120, 90)] {
+            let d: Vec<f32> = (0..w * h)
+                .map(|_| {
+                    rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                    let v = (rng >> 16) % 7;
+                    if v == 6 { NONE } else { (v / 2) as f32 * 3.0 }
+                })
+                .collect();
+            for max_size in [2, 5, 30, 200] {
+                let (mut a, mut b) = (d.clone(), d.clone());
+                remove_speckles(&mut a, w, h, max_size, 1.0);
+                speckles_reference(&mut b, w, h, max_size, 1.0);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&a), bits(&b), "{w}x{h} max {max_size}");
+            }
+        }
+    }
 
     #[test]
     fn speckles_go_large_regions_stay() {
