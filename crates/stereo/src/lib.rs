@@ -182,11 +182,19 @@ pub fn translation_pair(
 /// Smallest image side accepted.
 pub const MIN_SIDE: u32 = 16;
 
+/// Standard deviation of the intensities, from exact integer sums (one pass; vectorises).
 fn spread(img: &GrayImage) -> f32 {
     let px = img.as_raw();
     let n = px.len() as f64;
-    let mean = px.iter().map(|&v| v as f64).sum::<f64>() / n;
-    (px.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt() as f32
+    let (s, s2) = px.chunks(4096).fold((0u64, 0u64), |(s, s2), c| {
+        let (a, b) = c.iter().fold((0u32, 0u32), |(a, b), &v| {
+            let v = v as u32;
+            (a + v, b + v * v)
+        });
+        (s + a as u64, s2 + b as u64)
+    });
+    let mean = s as f64 / n;
+    (s2 as f64 / n - mean * mean).max(0.0).sqrt() as f32
 }
 
 /// Checks a pair before matching.
