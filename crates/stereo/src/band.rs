@@ -1362,6 +1362,13 @@ mod tests {
         (*seed >> 33) as u32
     }
 
+    /// A random band cost volume (costs 0..=62) and guide image.
+    fn random_volume(w: usize, h: usize, seed: &mut u64) -> (Vec<u8>, Vec<u8>) {
+        let cost = (0..w * h * K).map(|_| (lcg(seed) % 63) as u8).collect();
+        let guide = (0..w * h).map(|_| lcg(seed) as u8).collect();
+        (cost, guide)
+    }
+
     fn state_of(l: &[u8; K]) -> [u8; STATE] {
         let mut s = [BIG; STATE];
         s[MID..MID + K].copy_from_slice(l);
@@ -1432,10 +1439,7 @@ mod tests {
         // random volume with offsets that jump by 0, ±1, ±2, and far.
         let (w, h) = (37, 9);
         let mut seed = 9u64;
-        let cost: Vec<u8> = (0..w * h * K)
-            .map(|_| (lcg(&mut seed) % 63) as u8)
-            .collect();
-        let guide: Vec<u8> = (0..w * h).map(|_| lcg(&mut seed) as u8).collect();
+        let (cost, guide) = random_volume(w, h, &mut seed);
         let mut o = 20i32;
         let off: Vec<u16> = (0..w * h)
             .map(|_| {
@@ -1524,10 +1528,7 @@ mod tests {
         // WTA outputs as crate::sgm + crate::post on the same cost volume.
         let (w, h) = (45, 11);
         let mut seed = 13u64;
-        let cost: Vec<u8> = (0..w * h * K)
-            .map(|_| (lcg(&mut seed) % 63) as u8)
-            .collect();
-        let guide: Vec<u8> = (0..w * h).map(|_| lcg(&mut seed) as u8).collect();
+        let (cost, guide) = random_volume(w, h, &mut seed);
         let off = vec![0u16; w * h];
         let dims = Dims { w, h, d: K };
         let pen = Penalties {

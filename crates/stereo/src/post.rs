@@ -389,6 +389,30 @@ pub fn left_right_check_into(
         });
 }
 
+/// Calls `visit(q, qx, qy)` for the 4-neighbours inside the image of pixel `p` = (x, y).
+#[inline(always)]
+fn neighbours4(
+    p: usize,
+    x: usize,
+    y: usize,
+    w: usize,
+    h: usize,
+    visit: &mut impl FnMut(usize, usize, usize),
+) {
+    if x > 0 {
+        visit(p - 1, x - 1, y);
+    }
+    if x + 1 < w {
+        visit(p + 1, x + 1, y);
+    }
+    if y > 0 {
+        visit(p - w, x, y - 1);
+    }
+    if y + 1 < h {
+        visit(p + w, x, y + 1);
+    }
+}
+
 /// Seen flags, the flood-fill stack and a region's members.
 type SpeckleScratch = (Vec<bool>, Vec<(u32, u32)>, Vec<usize>);
 
@@ -469,18 +493,7 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
                             big = true;
                         }
                     };
-                    if x > 0 {
-                        visit(p - 1, x - 1, y);
-                    }
-                    if x + 1 < w {
-                        visit(p + 1, x + 1, y);
-                    }
-                    if y > 0 {
-                        visit(p - w, x, y - 1);
-                    }
-                    if y + 1 < h {
-                        visit(p + w, x, y + 1);
-                    }
+                    neighbours4(p, x, y, w, h, &mut visit);
                     if big {
                         break;
                     }
@@ -535,18 +548,7 @@ fn speckles_with(
                         stack.push((qx as u32, qy as u32));
                     }
                 };
-                if x > 0 {
-                    visit(p - 1, x - 1, y);
-                }
-                if x + 1 < w {
-                    visit(p + 1, x + 1, y);
-                }
-                if y > 0 {
-                    visit(p - w, x, y - 1);
-                }
-                if y + 1 < h {
-                    visit(p + w, x, y + 1);
-                }
+                neighbours4(p, x, y, w, h, &mut visit);
             }
             if size < max_size && !deferred {
                 for &p in members.iter() {
