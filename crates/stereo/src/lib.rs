@@ -326,9 +326,18 @@ impl Matcher {
         let mut t = Timings::default();
         let ms = |a: Instant| a.elapsed().as_secs_f64() * 1e3;
         let t0 = Instant::now();
+        // The full-size census does not depend on the coarse level: both at once.
+        let (cl, cr) = (&mut self.census_l, &mut self.census_r);
+        let mut census = move || {
+            let t1 = Instant::now();
+            rayon::join(
+                || census::census_into(left, cl),
+                || census::census_into(right, cr),
+            );
+            ms(t1)
+        };
         if banded {
             // Coarse level — the same matcher at half size over half the range.
-            let (lc, rc) = rayon::join(|| band::downsample2(left), || band::downsample2(right));
             let coarse = self.coarse.get_or_insert_with(|| {
                 Box::new(
                     Matcher::new(SgmConfig {
@@ -341,20 +350,25 @@ impl Matcher {
                     .expect("a valid config stays valid at half range"),
                 )
             });
-            let c = coarse.run(&lc, &rc)?;
+            let (c, census_ms) = rayon::join(
+                || {
+                    let (lc, rc) =
+                        rayon::join(|| band::downsample2(left), || band::downsample2(right));
+                    coarse.run(&lc, &rc).map(|c| (c, lc))
+                },
+                census,
+            );
+            let (c, lc) = c?;
             band::offsets_into(&c.disparity.data, &lc, left, dc, &mut self.offsets);
             self.coarse_conf = c.confidence;
             self.coarse_disp = c.disparity.data;
             self.coarse_w = lc.width() as usize;
+            // The census ran beside the coarse level; it is counted there.
             t.coarse_ms = ms(t0);
+            t.census_ms = census_ms;
+        } else {
+            t.census_ms = census();
         }
-        let t1 = Instant::now();
-        let (cl, cr) = (&mut self.census_l, &mut self.census_r);
-        rayon::join(
-            || census::census_into(left, cl),
-            || census::census_into(right, cr),
-        );
-        t.census_ms = ms(t1);
         let t2 = Instant::now();
         if band_path {
             band::cost_volume_into(
