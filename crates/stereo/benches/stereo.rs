@@ -1,7 +1,8 @@
 //! `make bench`: deepfly-stereo on every scene of ../shared/stereo, with OpenCV's StereoSGBM
 //! (SGBM_3WAY, bench/stereo_opencv.py) on the same scenes in the same run (interleaved per
 //! scene, the faster of a run before and after ours), both scored by the
-//! same code (deepfly_stereo::eval). Medians of BENCH_RUNS runs (default 5). Writes
+//! same code (deepfly_stereo::eval). Medians of BENCH_RUNS runs (default 5); deepfly's time is
+//! likewise the faster of two such medians. Writes
 //! target/bench/stereo.json and target/bench/stereo.md.
 
 use deepfly_core::disparity::read_pfm;
@@ -124,12 +125,19 @@ fn main() {
             .unwrap()
             .timings
             .total_ms;
-        let mut times = Vec::new();
+        // Two groups of runs, the faster of their medians: the same statistic as the peer's
+        // (the faster of its medians before and after ours), so the ratio compares like with
+        // like on this shared machine.
+        let mut medians = Vec::new();
         let mut last = None;
-        for _ in 0..runs {
-            let o = matcher.run(&scene.left, &scene.right).unwrap();
-            times.push(o.timings.total_ms);
-            last = Some(o);
+        for _ in 0..2 {
+            let mut times = Vec::new();
+            for _ in 0..runs {
+                let o = matcher.run(&scene.left, &scene.right).unwrap();
+                times.push(o.timings.total_ms);
+                last = Some(o);
+            }
+            medians.push(median(times));
         }
         let o = last.unwrap();
         if let Some(v) = faster(peer_before, run_peer(scene)) {
@@ -160,7 +168,7 @@ fn main() {
             size: format!("{}x{}", scene.left.width(), scene.left.height()),
             disparities: cfg.max_disparity,
             deepfly: score(&o.disparity.data, &scene.gt, &scene.mask),
-            deepfly_ms: median(times),
+            deepfly_ms: medians.iter().copied().fold(f64::MAX, f64::min),
             deepfly_first_call_ms: first_ms,
             refined: score(&ro.disparity.data, &scene.gt, &scene.mask),
             refined_ms: median(rtimes),
@@ -180,7 +188,7 @@ fn main() {
     let mut md = String::from(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are medians of kept-matcher runs; the ratio is deepfly / OpenCV (default threads). \
+         Times are the faster of two medians of kept-matcher runs, for both sides; the ratio is deepfly / OpenCV (default threads). \
          +refine = the optional slanted-plane stage.\n\n\
          | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | OpenCV ms | 1-thread ms | ratio |\n\
          |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
