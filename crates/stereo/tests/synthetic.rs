@@ -191,7 +191,8 @@ fn two_layers_with_occlusion() {
     }
 }
 
-/// A real scene, as a regression guard (not the benchmark): bad-2 stays under 5 %.
+/// A real scene, as a regression guard (not the benchmark): bad-2 stays under 4 % (it is 3.24 %
+/// in the bench; 3.5 % before the weighted median).
 #[test]
 fn real_scene_regression_guard() {
     let Some(dir) = deepfly_core::shared::locate("stereo/motorcycle_640x368") else {
@@ -205,7 +206,7 @@ fn real_scene_regression_guard() {
     let out = match_rectified(&scene.left, &scene.right, &cfg).unwrap();
     let s = score(&out.disparity.data, &scene.gt, &scene.mask);
     assert_eq!(s.density, 100.0);
-    assert!(s.bad2 < 5.0, "bad-2 {:.2} %", s.bad2);
+    assert!(s.bad2 < 4.0, "bad-2 {:.2} %", s.bad2);
 }
 
 #[test]
@@ -240,4 +241,32 @@ fn bad_inputs_give_typed_errors() {
     std::fs::write(&not_png, b"this is not an image").unwrap();
     let e = load_grey(&not_png).unwrap_err().to_string();
     assert!(e.contains("x.png"), "{e}");
+}
+
+/// Odd and small sizes through the banded path (64 disparities, just over the 64-pixel
+/// minimum, odd width so the half-size image drops a column) and the one-band path (32): dense
+/// maps that still find a constant shift in the interior.
+#[test]
+fn odd_sizes_through_the_band_paths() {
+    let t = Texture::new(6, 200, 100);
+    let d = 5.0f32;
+    for (w, h, dmax) in [(67u32, 65u32, 64usize), (33, 20, 32), (129, 71, 64)] {
+        let left = GrayImage::from_fn(w, h, |x, y| {
+            image::Luma([t.at(x as f32 / 2.5, y as f32 / 2.5).round() as u8])
+        });
+        let right = GrayImage::from_fn(w, h, |x, y| {
+            image::Luma([t.at((x as f32 + d) / 2.5, y as f32 / 2.5).round() as u8])
+        });
+        let cfg = SgmConfig {
+            max_disparity: dmax,
+            ..SgmConfig::default()
+        };
+        let out = match_rectified(&left, &right, &cfg).unwrap();
+        let v = &out.disparity.data;
+        assert_eq!(v.len(), (w * h) as usize);
+        assert!(v.iter().all(|x| x.is_finite()), "{w}x{h}: dense");
+        // The centre pixel, well inside, within half a pixel of the shift.
+        let c = v[((h / 2) * w + w / 2) as usize];
+        assert!((c - d).abs() < 0.5, "{w}x{h} D {dmax}: centre {c}");
+    }
 }
