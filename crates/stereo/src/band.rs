@@ -22,8 +22,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 pub const K: usize = 32;
 /// Bytes of one path state: `[BIG; MID] L[0..K] [BIG; ..]`.
 const STATE: usize = 128;
-/// Index of `L[0]` in a state.
-const MID: usize = K + 1;
+/// Index of `L[0]` in a state: K + 2 sentinels before it, so that a window shifted by up to
+/// −(K + 1) (one before band index 0) stays inside.
+const MID: usize = K + 2;
 /// Sentinel outside a band.
 const BIG: u8 = u8::MAX;
 
@@ -195,45 +196,13 @@ fn step(
 }
 
 /// Index in a state of the value before band index 0 of a pixel whose band starts `shift`
-/// above the previous one's (shifts beyond ±K read only sentinels).
+/// above the previous one's. At ±(K + 1) every value of the window, its ends included, is a
+/// sentinel, so larger shifts are clamped there; at ±K one end still sees the neighbour's
+/// last (first) value.
 #[inline(always)]
 fn window_start(shift: i32) -> usize {
-    (MID as i32 + shift.clamp(-(K as i32), K as i32) - 1) as usize
-}
-
-/// [`step`] with AVX2: the whole band is one register.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-unsafe fn step_avx2(
-    c: &[u8; K],
-    prev: &[u8; STATE],
-    shift: i32,
-    prev_min: u8,
-    p1: u8,
-    p2: u8,
-    out: &mut [u8; STATE],
-) -> u8 {
-    use std::arch::x86_64::*;
-    const { assert!(K == 32) };
-    let base = window_start(shift);
-    // SAFETY: base + 2 + 32 <= MID + 2K + 1 <= STATE, so the three loads stay in `prev`; the
-    // store covers MID .. MID + 32 of `out`; AVX2 is enabled here and checked by the caller.
-    unsafe {
-        let pp = prev.as_ptr().add(base);
-        let lo = _mm256_loadu_si256(pp as *const __m256i);
-        let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
-        let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
-        let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), _mm256_set1_epi8(p1 as i8));
-        let jump = _mm256_set1_epi8(prev_min.saturating_add(p2) as i8);
-        let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
-        let cv = _mm256_loadu_si256(c.as_ptr() as *const __m256i);
-        let v = _mm256_add_epi8(cv, _mm256_sub_epi8(best, _mm256_set1_epi8(prev_min as i8)));
-        _mm256_storeu_si256(out.as_mut_ptr().add(MID) as *mut __m256i, v);
-        let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
-        let r = _mm_min_epu8(r, _mm_srli_si128(r, 8));
-        _mm_extract_epi16(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)), 0) as u8
-    }
+    let s = shift.clamp(-(K as i32) - 1, K as i32 + 1);
+    (MID as i32 + s - 1) as usize
 }
 
 /// `out = a + b + c + d` over the band, widened to u16.
@@ -242,75 +211,6 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
     for k in 0..K {
         out[k] = a[MID + k] as u16 + b[MID + k] as u16 + c[MID + k] as u16 + d[MID + k] as u16;
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-unsafe fn sum4_avx2(
-    a: &[u8; STATE],
-    b: &[u8; STATE],
-    c: &[u8; STATE],
-    d: &[u8; STATE],
-    out: &mut [u16],
-) {
-    use std::arch::x86_64::*;
-    assert!(out.len() >= K);
-    // SAFETY: 16-byte loads at MID and MID + 16 (< STATE) and 32-byte stores at 0 and 16 of
-    // `out` (>= K = 32 values); AVX2 is enabled here and checked by the caller.
-    unsafe {
-        for half in 0..2 {
-            let at = |s: &[u8; STATE]| {
-                _mm256_cvtepu8_epi16(_mm_loadu_si128(
-                    s.as_ptr().add(MID + 16 * half) as *const __m128i
-                ))
-            };
-            let v = _mm256_add_epi16(
-                _mm256_add_epi16(at(a), at(b)),
-                _mm256_add_epi16(at(c), at(d)),
-            );
-            _mm256_storeu_si256(out.as_mut_ptr().add(16 * half) as *mut __m256i, v);
-        }
-    }
-}
-
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn step_any(
-    avx2: bool,
-    c: &[u8; K],
-    prev: &[u8; STATE],
-    shift: i32,
-    prev_min: u8,
-    p1: u8,
-    p2: u8,
-    out: &mut [u8; STATE],
-) -> u8 {
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: `avx2` is true only when the CPU reports AVX2.
-        return unsafe { step_avx2(c, prev, shift, prev_min, p1, p2, out) };
-    }
-    let _ = avx2;
-    step(c, prev, shift, prev_min, p1, p2, out)
-}
-
-#[inline(always)]
-fn sum_any(
-    avx2: bool,
-    a: &[u8; STATE],
-    b: &[u8; STATE],
-    c: &[u8; STATE],
-    d: &[u8; STATE],
-    out: &mut [u16],
-) {
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: `avx2` is true only when the CPU reports AVX2.
-        return unsafe { sum4_avx2(a, b, c, d, out) };
-    }
-    let _ = avx2;
-    sum4(a, b, c, d, out)
 }
 
 /// The vertical and both diagonal paths of one row with AVX2: each pixel's costs are loaded
@@ -467,7 +367,9 @@ unsafe fn horizontal_avx2(
         let p1v = _mm256_set1_epi8(p1 as i8);
         let mut prev = _mm256_setzero_si256();
         let mut prev_min = 0u8;
-        let mut spill = [BIG; 3 * K];
+        // The previous costs at 2K of BIG padding: windows at shifts −(K + 1) ..= K + 1 read
+        // 2K + s − 1 .. 2K + s + 1 + K, inside 5K.
+        let mut spill = [BIG; 5 * K];
         for xs in 0..w {
             let x = if forward { xs } else { w - 1 - xs };
             let (s, p2) = if xs == 0 {
@@ -481,14 +383,14 @@ unsafe fn horizontal_avx2(
             };
             let (lo, mid, hi) = if (-2..=2).contains(&s) {
                 (shifted(prev, s - 1), shifted(prev, s), shifted(prev, s + 1))
-            } else if s.abs() > K as i32 {
+            } else if s.abs() > K as i32 + 1 {
                 (big, big, big)
             } else {
                 // Rare large shifts: through memory (this one stalls).
-                _mm256_storeu_si256(spill.as_mut_ptr().add(K) as *mut __m256i, prev);
+                _mm256_storeu_si256(spill.as_mut_ptr().add(2 * K) as *mut __m256i, prev);
                 let at = |t: i32| {
                     _mm256_loadu_si256(
-                        spill.as_ptr().offset(K as isize + t as isize) as *const __m256i
+                        spill.as_ptr().offset(2 * K as isize + t as isize) as *const __m256i
                     )
                 };
                 (at(s - 1), at(s), at(s + 1))
@@ -675,8 +577,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
         for x in 0..w {
             let c = &crow[x];
             let ox = o[x] as i32;
-            cv_min[x] = step_any(
-                avx2,
+            cv_min[x] = step(
                 c,
                 &pv[x],
                 ox - op[x] as i32,
@@ -690,8 +591,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
             } else {
                 (&pa[x - 1], pa_min[x - 1], ox - op[x - 1] as i32)
             };
-            ca_min[x] = step_any(
-                avx2,
+            ca_min[x] = step(
                 c,
                 pa_x,
                 sa,
@@ -705,8 +605,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
             } else {
                 (&pb[x + 1], pb_min[x + 1], ox - op[x + 1] as i32)
             };
-            cb_min[x] = step_any(
-                avx2,
+            cb_min[x] = step(
                 c,
                 pb_x,
                 sb,
@@ -740,18 +639,8 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
             } else {
                 (hz[xp], prev_min, o[x] as i32 - o[xp] as i32)
             };
-            prev_min = step_any(
-                avx2,
-                &crow[x],
-                &before,
-                s,
-                pm,
-                p1,
-                p2_of(g[x], g[xp]),
-                &mut hz[x],
-            );
-            sum_any(
-                avx2,
+            prev_min = step(&crow[x], &before, s, pm, p1, p2_of(g[x], g[xp]), &mut hz[x]);
+            sum4(
                 &hz[x],
                 &cv[x],
                 &ca[x],
@@ -1395,33 +1284,39 @@ mod tests {
         let m = step(&c, &prev, K as i32 + 3, 0, 5, 20, &mut out);
         assert_eq!(&out[MID..MID + K], &[21u8; K]);
         assert_eq!(m, 21);
+        // At a shift of exactly K the bands touch: band index 0 is one above the neighbour's
+        // last, so it sees that value at ±1 (P1); one further and nothing is seen.
+        let mut lq = [50u8; K];
+        lq[K - 1] = 0;
+        let prev = state_of(&lq);
+        step(&c, &prev, K as i32, 0, 5, 20, &mut out);
+        let mut want = [21u8; K];
+        want[0] = 6;
+        assert_eq!(&out[MID..MID + K], &want);
+        step(&c, &prev, K as i32 + 1, 0, 5, 20, &mut out);
+        assert_eq!(&out[MID..MID + K], &[21u8; K]);
+        // And mirrored: the neighbour's band starts K above; its first value is index K − 1's
+        // neighbour.
+        let mut lq = [50u8; K];
+        lq[0] = 0;
+        let prev = state_of(&lq);
+        step(&c, &prev, -(K as i32), 0, 5, 20, &mut out);
+        let mut want = [21u8; K];
+        want[K - 1] = 6;
+        assert_eq!(&out[MID..MID + K], &want);
         // The padding stays sentinels.
         assert!(out[..MID].iter().chain(&out[MID + K..]).all(|&v| v == BIG));
     }
 
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn avx2_kernels_equal_the_portable_ones() {
+    fn avx2_wta_pixel_equals_the_portable_one() {
         if !std::arch::is_x86_feature_detected!("avx2") {
             eprintln!("skipped: this CPU has no AVX2");
             return;
         }
         let mut seed = 5u64;
         for _ in 0..500 {
-            let c: [u8; K] = std::array::from_fn(|_| (lcg(&mut seed) % 63) as u8);
-            let lq: [u8; K] = std::array::from_fn(|_| (lcg(&mut seed) % 180) as u8);
-            let pm = *lq.iter().min().unwrap();
-            let prev = state_of(&lq);
-            let shift = (lcg(&mut seed) % 81) as i32 - 40;
-            let (p1, p2) = (
-                (lcg(&mut seed) % 12 + 1) as u8,
-                (lcg(&mut seed) % 170 + 12) as u8,
-            );
-            let (mut a, mut b) = (fresh_state(), fresh_state());
-            let ma = step(&c, &prev, shift, pm, p1, p2, &mut a);
-            // SAFETY: AVX2 checked above.
-            let mb = unsafe { step_avx2(&c, &prev, shift, pm, p1, p2, &mut b) };
-            assert_eq!((ma, a), (mb, b), "shift {shift}");
             let f: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
             let g: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
             let valid = (lcg(&mut seed) as usize % K) + 1;
@@ -1435,15 +1330,17 @@ mod tests {
 
     #[test]
     fn the_avx2_pass_equals_the_portable_one() {
-        // Whole passes (including the register-kept horizontal path and its shuffles) over a
-        // random volume with offsets that jump by 0, ±1, ±2, and far.
+        // Whole passes (the AVX2 vertical/diagonal steps, the register-kept horizontal path
+        // and its shuffles) over a random volume with offsets that jump by 0, ±1, ±2, more, and
+        // beyond a band (no overlap).
         let (w, h) = (37, 9);
         let mut seed = 9u64;
         let (cost, guide) = random_volume(w, h, &mut seed);
         let mut o = 20i32;
         let off: Vec<u16> = (0..w * h)
             .map(|_| {
-                o = (o + [0, 0, 1, -1, 2, -2, 7, -9][lcg(&mut seed) as usize % 8]).clamp(0, 40);
+                o = (o + [0, 0, 1, -1, 2, -2, 7, -9, 40, -40][lcg(&mut seed) as usize % 10])
+                    .clamp(0, 40);
                 o as u16
             })
             .collect();
