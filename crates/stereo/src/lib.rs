@@ -326,7 +326,7 @@ impl Matcher {
         let mut t = Timings::default();
         let ms = |a: Instant| a.elapsed().as_secs_f64() * 1e3;
         let t0 = Instant::now();
-        // The full-size census does not depend on the coarse level: both at once.
+        // (Running the full-size census beside the coarse level measured no faster here.)
         let (cl, cr) = (&mut self.census_l, &mut self.census_r);
         let mut census = move || {
             let t1 = Instant::now();
@@ -350,25 +350,15 @@ impl Matcher {
                     .expect("a valid config stays valid at half range"),
                 )
             });
-            let (c, census_ms) = rayon::join(
-                || {
-                    let (lc, rc) =
-                        rayon::join(|| band::downsample2(left), || band::downsample2(right));
-                    coarse.run(&lc, &rc).map(|c| (c, lc))
-                },
-                census,
-            );
-            let (c, lc) = c?;
+            let (lc, rc) = rayon::join(|| band::downsample2(left), || band::downsample2(right));
+            let c = coarse.run(&lc, &rc)?;
             band::offsets_into(&c.disparity.data, &lc, left, dc, &mut self.offsets);
             self.coarse_conf = c.confidence;
             self.coarse_disp = c.disparity.data;
             self.coarse_w = lc.width() as usize;
-            // The census ran beside the coarse level; it is counted there.
             t.coarse_ms = ms(t0);
-            t.census_ms = census_ms;
-        } else {
-            t.census_ms = census();
         }
+        t.census_ms = census();
         let t2 = Instant::now();
         if band_path {
             band::cost_volume_into(
