@@ -16,7 +16,7 @@ use crate::sgm::{Dims, Penalties};
 use image::GrayImage;
 use multiversion::multiversion;
 use rayon::prelude::*;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// Disparities per band.
 pub const K: usize = 32;
@@ -700,15 +700,31 @@ impl SharedRows {
 }
 
 /// Waits until `ready()` holds: spins briefly, then yields (the other pass thread is
-/// normally a few rows away).
-fn wait_for(ready: impl Fn() -> bool) {
+/// normally a few rows away). Panics if the other thread has failed (`failed`), which would
+/// otherwise leave this one waiting for ever.
+fn wait_for(ready: impl Fn() -> bool, failed: &AtomicBool) {
     let mut spins = 0u32;
     while !ready() {
+        assert!(
+            !failed.load(Ordering::Acquire),
+            "the other aggregation pass failed"
+        );
         if spins < 1000 {
             std::hint::spin_loop();
             spins += 1;
         } else {
             std::thread::yield_now();
+        }
+    }
+}
+
+/// Raises `failed` if the thread holding it unwinds.
+struct FailFlag<'a>(&'a AtomicBool);
+
+impl Drop for FailFlag<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.store(true, Ordering::Release);
         }
     }
 }
@@ -765,7 +781,9 @@ pub fn aggregate_wta_with(
     let (r_top, r_bottom) = out.right.split_at_mut(mid * w);
     let (m_top, m_bottom) = out.margin.split_at_mut(mid * w);
     let off = input.off;
+    let failed = AtomicBool::new(false);
     let run = |st: &mut PassState, lo: &mut [f32], ro: &mut [f32], mo: &mut [f32]| {
+        let _flag = FailFlag(&failed);
         let forward = st.forward;
         let mut local = vec![0u16; row];
         // The forward pass finishes the bottom half (outputs from row mid), the backward the top.
@@ -786,9 +804,9 @@ pub fn aggregate_wta_with(
             }
             st.row(input, &mut local);
             if forward {
-                wait_for(|| bottom_done.load(Ordering::Acquire) <= y);
+                wait_for(|| bottom_done.load(Ordering::Acquire) <= y, &failed);
             } else {
-                wait_for(|| top_done.load(Ordering::Acquire) > y);
+                wait_for(|| top_done.load(Ordering::Acquire) > y, &failed);
             }
             // SAFETY: row y was published by the other thread, which never writes it again.
             let other = unsafe { shared.row(y) };

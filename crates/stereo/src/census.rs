@@ -46,7 +46,7 @@ pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u
     }
     let pw = w + 2 * rx;
     let px = img.as_raw();
-    PAD.with_borrow_mut(|pad| {
+    crate::with_scratch(&PAD, |pad| {
         pad.resize(pw * (h + 2 * ry), 0);
         for (py, prow) in pad.chunks_mut(pw).enumerate() {
             let src = &px[py.saturating_sub(ry).min(h - 1) * w..][..w];

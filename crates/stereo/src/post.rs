@@ -429,7 +429,7 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
         static SCRATCH: std::cell::RefCell<SpeckleScratch> =
             const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
     }
-    let with_scratch = |f: &mut dyn FnMut(&mut SpeckleScratch)| SCRATCH.with_borrow_mut(|s| f(s));
+    let with_scratch = |f: &mut dyn FnMut(&mut SpeckleScratch)| crate::with_scratch(&SCRATCH, f);
     let m = h / 2;
     {
         let (top, bottom) = disp.split_at_mut(m * w);
@@ -458,7 +458,7 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
     thread_local! {
         static MARKS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
-    MARKS.with_borrow_mut(|mark| {
+    crate::with_scratch(&MARKS, |mark| {
         with_scratch(&mut |(_, stack, members)| {
             mark.clear();
             mark.resize(w * h, 0);
@@ -838,7 +838,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     }
     let top = disp.iter().copied().fold(0.0f32, f32::max);
     let scale = (65535.0 / (top + 1.0)).floor().max(1.0);
-    KEYS.with_borrow_mut(|(dq, tmp)| {
+    crate::with_scratch(&KEYS, |(dq, tmp)| {
         // Fixed-point disparity, shifted into the key's high half.
         dq.clear();
         dq.par_extend(
