@@ -3,8 +3,10 @@
 //! (the hierarchical scheme of tSGM, Rothermel et al. 2012).
 //!
 //! At 640x368x64 the full volume is 15 M cells per path; the half-resolution volume is 1/8 of
-//! that and the band 1/4, so the pair costs about 3/8 of full-range matching, and the band
-//! keeps the fine level from jumping to far-off false minima in weak texture.
+//! that and the 32-disparity band 1/2, so 5/8 of the cells — and a path step costs per
+//! register, one 32-byte register per band against two for 64 disparities. The band also
+//! keeps the fine level from jumping to far-off false minima in weak texture (bad-2 on the
+//! shared scenes 3.28 % against 3.30 % for full-range SGM, before the weighted median).
 //!
 //! Each pixel's band starts at its own offset `o(p)`, so a path step from `q` to `p` reads
 //! `q`'s costs shifted by `o(p) − o(q)`. Path states are stored with [`BIG`] padding on both
