@@ -971,10 +971,9 @@ struct RightWindow {
 
 #[cfg(target_arch = "x86_64")]
 impl RightWindow {
-    #[target_feature(enable = "avx2")]
     fn new() -> Self {
-        use std::arch::x86_64::*;
-        let z = _mm256_setzero_si256();
+        // SAFETY: all-zero bits are a valid __m256i (a plain 32-byte vector).
+        let z: std::arch::x86_64::__m256i = unsafe { std::mem::zeroed() };
         Self {
             c: [z; 2],
             d: [z; 2],
@@ -1010,6 +1009,15 @@ impl RightWindow {
             self.at = at;
             return;
         }
+        self.reload(at, best_r, d_r);
+    }
+
+    /// The rare move: write the window back and load it at `at` (kept out of line so that
+    /// [`RightWindow::place`] stays small enough to inline).
+    #[target_feature(enable = "avx2")]
+    #[inline(never)]
+    fn reload(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
+        use std::arch::x86_64::*;
         self.flush(best_r, d_r);
         assert!(at + K <= best_r.len() && at + K <= d_r.len());
         // SAFETY: 2 x 16 u16 at `at` .. `at` + 32, inside both slices (checked).
@@ -1106,9 +1114,8 @@ fn wta_row_with(
     let mut best_r = vec![u16::MAX; w];
     let mut d_r = vec![u16::MAX; w];
     let mut s = [0u16; K];
-    // SAFETY: only with AVX2, which the CPU reports.
     #[cfg(target_arch = "x86_64")]
-    let mut win = avx2.then(|| unsafe { RightWindow::new() });
+    let mut win = RightWindow::new();
     for x in 0..w {
         let (fo, bo) = (&f[x * K..(x + 1) * K], &b[x * K..(x + 1) * K]);
         // The other pass's row comes from memory (it was written long before): fetch ahead.
@@ -1142,13 +1149,11 @@ fn wta_row_with(
         if avx2 {
             // SAFETY (both calls): only with AVX2, which the CPU reports.
             if valid == K {
-                let win = win.as_mut().expect("made when avx2");
                 unsafe {
                     win.place(x + 1 - o - K, &mut best_r, &mut d_r);
                     win.update(&s, o);
                 }
             } else {
-                let win = win.as_mut().expect("made when avx2");
                 unsafe { win.flush(&mut best_r, &mut d_r) };
                 right_scalar(&s, valid, x, o, &mut best_r, &mut d_r);
             }
@@ -1180,7 +1185,8 @@ fn wta_row_with(
         lrow[x] = dsub;
     }
     #[cfg(target_arch = "x86_64")]
-    if let Some(win) = win.as_mut() {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
         // SAFETY: only with AVX2, which the CPU reports.
         unsafe { win.flush(&mut best_r, &mut d_r) };
     }
