@@ -89,6 +89,17 @@ pub struct Provenance {
     pub description: Option<String>,
 }
 
+impl Provenance {
+    /// A provenance with only its source (no command, no description).
+    pub fn source(source: impl Into<String>) -> Self {
+        Self {
+            source: source.into(),
+            command: None,
+            description: None,
+        }
+    }
+}
+
 /// Labelling progress of one map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -1005,18 +1016,8 @@ mod tests {
     fn examples_carry_augmented_targets() {
         let dir = tempfile::tempdir().unwrap();
         let size = FrameSize::new(100, 50);
-        let mut w = DatasetWriter::create(
-            dir.path(),
-            "t",
-            size,
-            false,
-            Provenance {
-                source: "test".into(),
-                command: None,
-                description: None,
-            },
-        )
-        .unwrap();
+        let mut w = DatasetWriter::create(dir.path(), "t", size, false, Provenance::source("test"))
+            .unwrap();
         let map = GrayImage::from_fn(100, 50, |x, _| image::Luma([x as u8]));
         let a = NavBox {
             x0: 0.0,

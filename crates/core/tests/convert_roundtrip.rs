@@ -13,18 +13,7 @@ const F: FrameSize = FrameSize::PAPER;
 const FORMATS: [LabelFormat; 3] = [LabelFormat::Coco, LabelFormat::Yolo, LabelFormat::Voc];
 
 fn dataset(root: &Path, labels: &[Label]) -> Dataset {
-    let mut w = DatasetWriter::create(
-        root,
-        "t",
-        F,
-        false,
-        Provenance {
-            source: "test".into(),
-            command: None,
-            description: None,
-        },
-    )
-    .unwrap();
+    let mut w = DatasetWriter::create(root, "t", F, false, Provenance::source("test")).unwrap();
     let map = GrayImage::new(F.width, F.height);
     for (i, l) in labels.iter().enumerate() {
         w.add(&format!("m{i}"), "train", &map, None, l).unwrap();

@@ -13,18 +13,8 @@ use std::path::Path;
 const SIZE: FrameSize = FrameSize::new(64, 40);
 
 fn build(root: &Path) -> Dataset {
-    let mut w = DatasetWriter::create(
-        root,
-        "broken",
-        SIZE,
-        false,
-        Provenance {
-            source: "test".into(),
-            command: None,
-            description: None,
-        },
-    )
-    .unwrap();
+    let mut w =
+        DatasetWriter::create(root, "broken", SIZE, false, Provenance::source("test")).unwrap();
     let map = GrayImage::from_pixel(64, 40, image::Luma([10]));
     for i in 0..9 {
         let label = Label::labelled(vec![NavBox::new(4.0, 4.0, 20.0, 30.0, SIZE).unwrap()]);

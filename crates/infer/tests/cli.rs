@@ -10,6 +10,12 @@ fn dfinfer(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// The command failed, saying `msg`.
+fn fails_with(o: &Output, msg: &str) {
+    assert!(!o.status.success(), "succeeded: {}", text(o));
+    assert!(text(o).contains(msg), "no {msg:?} in: {}", text(o));
+}
+
 fn text(o: &Output) -> String {
     format!(
         "{}{}",
@@ -88,12 +94,7 @@ fn bad_inputs_are_named() {
         out.to_str().unwrap(),
         "--rectified",
     ]);
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("left image is 64x48, right image is 60x48"),
-        "{}",
-        text(&o)
-    );
+    fails_with(&o, "left image is 64x48, right image is 60x48");
     let o = dfinfer(&[
         "disparity",
         a.to_str().unwrap(),
@@ -102,8 +103,7 @@ fn bad_inputs_are_named() {
         out.to_str().unwrap(),
         "--rectified",
     ]);
-    assert!(!o.status.success());
-    assert!(text(&o).contains("junk.png"), "{}", text(&o));
+    fails_with(&o, "junk.png");
     // The same frame twice (Bebop aspect, random 4 px blocks for features): the manoeuvre
     // failed, and no map is made from it.
     let mut seed = 12345u32;
@@ -126,11 +126,6 @@ fn bad_inputs_are_named() {
         "-o",
         out.to_str().unwrap(),
     ]);
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("rectification failed: the camera did not move"),
-        "{}",
-        text(&o)
-    );
+    fails_with(&o, "rectification failed: the camera did not move");
     assert!(!out.exists(), "no map written on failure");
 }

@@ -30,23 +30,13 @@ const MID: usize = K + 2;
 /// Sentinel outside a band.
 const BIG: u8 = u8::MAX;
 
-/// Half-size image, each pixel the rounded mean of a 2x2 block (odd last rows/columns dropped).
+/// Half-size image, each pixel the rounded mean of a 2x2 block: `image`'s area-averaging
+/// thumbnail of the even-sized part (an odd last row or column is dropped, so coarse pixel i
+/// covers full-size pixels 2i and 2i + 1 exactly, as [`offsets`] assumes).
 pub fn downsample2(img: &GrayImage) -> GrayImage {
     let (w, h) = (img.width() / 2, img.height() / 2);
-    let src = img.as_raw();
-    let sw = img.width() as usize;
-    let mut out = vec![0u8; (w * h) as usize];
-    out.par_chunks_mut(w as usize)
-        .enumerate()
-        .for_each(|(y, row)| {
-            let (a, b) = (&src[2 * y * sw..][..sw], &src[(2 * y + 1) * sw..][..sw]);
-            for (x, o) in row.iter_mut().enumerate() {
-                let s =
-                    a[2 * x] as u16 + a[2 * x + 1] as u16 + b[2 * x] as u16 + b[2 * x + 1] as u16;
-                *o = ((s + 2) / 4) as u8;
-            }
-        });
-    GrayImage::from_raw(w, h, out).expect("w*h pixels")
+    let even = image::imageops::crop_imm(img, 0, 0, 2 * w, 2 * h);
+    image::imageops::thumbnail(&*even, w, h)
 }
 
 /// Band offsets at full resolution from a dense half-resolution map `coarse` of the
@@ -1478,12 +1468,13 @@ mod tests {
 
     #[test]
     fn downsample_by_hand() {
-        // 2x2 blocks [10, 20; 30, 41] -> 25.25 -> 25; the odd last column is dropped.
-        let img = GrayImage::from_raw(3, 2, vec![10, 20, 99, 30, 41, 99]).unwrap();
+        // 2x2 blocks [10, 20; 30, 41] -> 25.25 -> 25 and [0, 0; 0, 2] -> 0.5 -> 1 (half up);
+        // the odd last column (99) is dropped.
+        let img = GrayImage::from_raw(5, 2, vec![10, 20, 0, 0, 99, 30, 41, 0, 2, 99]).unwrap();
         let s = downsample2(&img);
         assert_eq!(
             (s.width(), s.height(), s.as_raw().clone()),
-            (1, 1, vec![25])
+            (2, 1, vec![25, 1])
         );
     }
 

@@ -149,15 +149,10 @@ unsafe fn step_avx2<const D: usize, const P: usize>(
         r = _mm_min_epu8(r, _mm_srli_si128(r, 4));
         r = _mm_min_epu8(r, _mm_srli_si128(r, 2));
         r = _mm_min_epu8(r, _mm_srli_si128(r, 1));
-        let mut mm = _mm_cvtsi128_si32(r) as u8;
-        // Tail (D = 16, 48, 80): the same step, scalar.
-        let jump = prev_min.saturating_add(p2);
-        for d in k..D {
-            let near = prev[d].min(prev[d + 2]).saturating_add(p1);
-            let best = prev[d + 1].min(near).min(jump);
-            let v = c[d] + (best - prev_min);
-            out[d + 1] = v;
-            mm = mm.min(v);
+        let mm = _mm_cvtsi128_si32(r) as u8;
+        // Tail (D = 16, 48, 80): the portable step on what is left.
+        if k < D {
+            return mm.min(step(&c[k..], &prev[k..], prev_min, p1, p2, &mut out[k..]));
         }
         mm
     }

@@ -20,6 +20,12 @@ fn dftrain(dir: &Path, args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// The command failed, saying `msg`.
+fn fails_with(o: &Output, msg: &str) {
+    assert!(!o.status.success(), "succeeded: {}", text(o));
+    assert!(text(o).contains(msg), "no {msg:?} in: {}", text(o));
+}
+
 fn text(o: &Output) -> String {
     format!(
         "{}{}",
@@ -92,8 +98,7 @@ fn sample_dataset_is_reproducible() {
     }
     // Refuses to overwrite without --force.
     let o = dftrain(dir.path(), &args);
-    assert!(!o.status.success());
-    assert!(text(&o).contains("pass --force"), "{}", text(&o));
+    fails_with(&o, "pass --force");
 }
 
 #[test]
@@ -202,12 +207,7 @@ fn preview_draws_a_sheet() {
             "--scale=-1",
         ],
     );
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("--scale must be in (0, 4], got -1"),
-        "{}",
-        text(&o)
-    );
+    fails_with(&o, "--scale must be in (0, 4], got -1");
 }
 
 #[test]
@@ -243,12 +243,7 @@ fn convert_round_trip_through_the_cli() {
         dir.path(),
         &["data", "convert", "ds", "--to", "xml", "-o", "x"],
     );
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("unknown label format `xml`"),
-        "{}",
-        text(&o)
-    );
+    fails_with(&o, "unknown label format `xml`");
 }
 
 #[test]
@@ -322,11 +317,9 @@ fn augment_mirrors_labels_with_maps() {
             bad.to_str().unwrap(),
         ],
     );
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("bad.toml:2:1: key `augment.mirror_prob`: unknown field `mirror_prob`"),
-        "{}",
-        text(&o)
+    fails_with(
+        &o,
+        "bad.toml:2:1: key `augment.mirror_prob`: unknown field `mirror_prob`",
     );
 }
 
