@@ -62,6 +62,9 @@ pub enum Command {
         #[arg(long, value_enum, default_value = "best")]
         checkpoint: crate::export::Which,
     },
+    /// Redraw a run's curves.png (loss, learning rate, validation metrics) from its
+    /// metrics.csv; `fit` redraws it at every checkpoint.
+    Plot { run: PathBuf },
 }
 
 #[derive(Debug, Subcommand)]
@@ -264,6 +267,11 @@ pub fn run() -> anyhow::Result<ExitCode> {
                     m.count_accuracy, m.slot_iou, m.order_failure_rate, m.waypoint_success
                 );
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Plot { run } => {
+            let out = crate::plot::plot_run(&run)?;
+            println!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Export {

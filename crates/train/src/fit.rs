@@ -222,6 +222,10 @@ pub fn fit(a: &FitArgs) -> Result<FitReport> {
                 if val.is_some() && best_iter == Some(done) {
                     copy_as_best(run, &dir)?;
                 }
+                // The curves are a view of metrics.csv: a drawing failure must not stop training.
+                if let Err(e) = crate::plot::plot_run(run) {
+                    eprintln!("warning: curves.png not drawn: {e:#}");
+                }
             }
             if last {
                 break;

@@ -7,6 +7,7 @@ pub mod eval;
 pub mod export;
 pub mod fit;
 pub mod model;
+pub mod plot;
 pub mod progress;
 pub mod synth;
 pub mod train;

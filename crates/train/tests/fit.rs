@@ -83,6 +83,13 @@ fn overfits_a_dozen_maps() {
     assert!(csv.starts_with("iteration,phase,lr,loss"));
     assert_eq!(latest_checkpoint(&run).unwrap().unwrap().1.iterations, 400);
     assert!(run.join("best/model.bin").exists());
+    // The curves are redrawn at each checkpoint: a PNG of the plot's size.
+    let png = image::open(run.join("curves.png")).unwrap();
+    assert_eq!(
+        (png.width(), png.height()),
+        deepfly_train::plot::SIZE,
+        "curves.png"
+    );
 }
 
 /// A run stopped after 6 iterations and resumed to 12 logs the same losses for iterations
