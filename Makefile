@@ -41,7 +41,9 @@ bench:
 	$(CARGO) bench -p deepfly-stereo --bench stereo --locked
 	$(CARGO) bench -p deepfly-sim --bench render --locked
 	$(CARGO) bench -p deepfly-train --bench synth --locked
-	@echo "bench: see target/bench/{core,stereo,sim,synth}.md"
+	python3 -c "import torch" 2>/dev/null || python3 -m pip install --quiet torch
+	$(CARGO) bench -p deepfly-train --bench model --locked
+	@echo "bench: see target/bench/{core,stereo,sim,synth,model}.md"
 
 clean:
 	$(CARGO) clean

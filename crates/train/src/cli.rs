@@ -263,8 +263,12 @@ pub fn run() -> anyhow::Result<ExitCode> {
                         .map_or("-".into(), |b| format!("{b:.4}"))
                 );
                 println!(
-                    "count accuracy {:.3}  slot IoU {:.3}  order failures {:.3}  waypoint success {:.3}",
-                    m.count_accuracy, m.slot_iou, m.order_failure_rate, m.waypoint_success
+                    "count accuracy {:.3}  slot IoU {:.3}  order failures {:.3}  waypoint success {:.3}  mirror IoU {:.3}",
+                    m.count_accuracy,
+                    m.slot_iou,
+                    m.order_failure_rate,
+                    m.waypoint_success,
+                    m.mirror_iou
                 );
             }
             Ok(ExitCode::SUCCESS)

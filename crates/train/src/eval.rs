@@ -7,6 +7,7 @@ use crate::model::Net;
 use crate::train::{Batch, Head, TrainConfig, load_batch, loss};
 use anyhow::Result;
 use burn::prelude::*;
+use deepfly_core::augment::mirror_boxes;
 use deepfly_core::boxes::NavBox;
 use deepfly_core::dataset::Dataset;
 use deepfly_core::target::{TARGET_LEN, decode};
@@ -26,6 +27,11 @@ pub struct EvalStats {
     pub order_failure_rate: f64,
     /// The waypoint of the prediction is a true navigable point (boxes head).
     pub waypoint_success: f64,
+    /// Mirror equivariance (boxes head): mean slot-wise IoU between the prediction on the
+    /// mirrored map and the mirrored prediction (both in left-to-right order; a slot filled in
+    /// one and not the other scores 0, two empty predictions 1). Training mirrors maps
+    /// (§4.3), so a network that learnt the task, not the data set, scores near 1.
+    pub mirror_iou: f64,
 }
 
 /// One map's prediction, for galleries.
@@ -45,6 +51,17 @@ fn iou(a: &NavBox, b: &NavBox) -> f64 {
     if u > 0.0 { i / u } else { 0.0 }
 }
 
+/// Slot-wise IoU of `mirror(prediction)` and `prediction_of_mirror`, averaged over the
+/// slots either fills; 1 when both are empty.
+pub fn mirror_agreement(prediction: &[NavBox], of_mirror: &[NavBox], width: u32) -> f64 {
+    let p = mirror_boxes(prediction, width);
+    let n = p.len().max(of_mirror.len());
+    if n == 0 {
+        return 1.0;
+    }
+    p.iter().zip(of_mirror).map(|(a, b)| iou(a, b)).sum::<f64>() / n as f64
+}
+
 /// Runs `net` (validation mode) over `ids` in batches and scores it.
 pub fn evaluate(
     net: &Net,
@@ -61,13 +78,25 @@ pub fn evaluate(
     for chunk in ids.chunks(cfg.train.batch.max(1)) {
         let picks: Vec<(u64, u64, &str)> = chunk.iter().map(|id| (0, 0, id.as_str())).collect();
         let b: Batch = load_batch(ds, cfg, &picks, false)?;
-        let out = net.forward(b.input_tensor(h, w, device));
+        let input = b.input_tensor(h, w, device);
+        let mirrored_out = match cfg.model.head {
+            Head::Boxes => Some(net.forward(input.clone().flip([3]))),
+            Head::Count => None,
+        };
+        let out = net.forward(input);
         let l = loss(cfg.model.head, out.clone(), &b, device).into_scalar::<f32>() as f64;
         s.loss += l * b.n as f64;
         let values: Vec<f32> = out
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| anyhow::anyhow!("network output: {e:?}"))?;
+        let mirrored: Vec<f32> = match mirrored_out {
+            Some(t) => t
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| anyhow::anyhow!("network output: {e:?}"))?,
+            None => vec![],
+        };
         let k = cfg.model.outputs();
         for (j, id) in chunk.iter().enumerate() {
             let row = &values[j * k..(j + 1) * k];
@@ -99,6 +128,8 @@ pub fn evaluate(
                     let order_ok = d.check_order().is_ok();
                     s.order_failure_rate += (!order_ok) as u8 as f64;
                     let boxes = d.boxes();
+                    s.mirror_iou += decode(&mirrored[j * k..(j + 1) * k], frame, &cfg.target)
+                        .map_or(0.0, |m| mirror_agreement(&boxes, &m.boxes(), frame.width));
                     s.count_accuracy += (d.count() == truth.len()) as u8 as f64;
                     for (slot, t) in truth.iter().enumerate() {
                         iou_sum += d.slots[slot].map_or(0.0, |p| iou(&p, t));
@@ -127,10 +158,39 @@ pub fn evaluate(
     s.count_accuracy /= n;
     s.order_failure_rate /= n;
     s.waypoint_success /= n;
+    s.mirror_iou /= n;
     s.slot_iou = if iou_n > 0 {
         iou_sum / iou_n as f64
     } else {
         0.0
     };
     Ok((s, preds))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn b(x0: f32, y0: f32, x1: f32, y1: f32) -> NavBox {
+        NavBox { x0, y0, x1, y1 }
+    }
+
+    /// Values by hand on a 100-pixel-wide map: x ↦ 100 − x.
+    #[test]
+    fn mirror_agreement_by_hand() {
+        let p = [b(0., 0., 40., 50.)];
+        assert_eq!(mirror_agreement(&p, &[b(60., 0., 100., 50.)], 100), 1.0);
+        // Half the height: IoU 2000 / 4000.
+        assert_eq!(mirror_agreement(&p, &[b(60., 0., 100., 25.)], 100), 0.5);
+        assert_eq!(mirror_agreement(&p, &[], 100), 0.0);
+        assert_eq!(mirror_agreement(&[], &[], 100), 1.0);
+        // Two boxes mirror to [10–40, 70–90] (order reversed, then sorted left to right);
+        // one matching box of two slots: 0.5.
+        let two = [b(10., 0., 30., 10.), b(60., 0., 90., 10.)];
+        assert_eq!(mirror_agreement(&two, &[b(10., 0., 40., 10.)], 100), 0.5);
+        assert_eq!(
+            mirror_agreement(&two, &[b(10., 0., 40., 10.), b(70., 0., 90., 10.)], 100),
+            1.0
+        );
+    }
 }

@@ -1,0 +1,188 @@
+//! `make bench`: the paper's 51-layer ResNet (§4.1, ResNetConfig defaults) at 640x368 —
+//! forward latency at batch 1 and the training step at batch 6 (Euclidean loss, SGD with
+//! momentum and weight decay, §4.3) — on Burn's backend `BENCH_DEVICE` (default `flex`, the
+//! fast CPU one), against PyTorch CPU with 2 threads (bench/model_torch.py, same network) in
+//! the same run, rounds interleaved so that both see the same load on this shared machine.
+//! Medians over every timed pass; BENCH_ROUNDS rounds (default 2) of BENCH_FORWARDS forward
+//! passes (default 5) and BENCH_STEPS steps (default 3) each, after one warm-up of each.
+//! Writes target/bench/model.json and target/bench/model.md.
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use deepfly_train::model::{Net, ResNetConfig, trainable_parameter_count};
+use deepfly_train::train::{TrainSpec, device, optimiser};
+use std::time::Instant;
+
+fn env(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    Some(v[v.len() / 2])
+}
+
+fn main() {
+    let (rounds, forwards, steps) = (
+        env("BENCH_ROUNDS", 2),
+        env("BENCH_FORWARDS", 5),
+        env("BENCH_STEPS", 3),
+    );
+    let backend = std::env::var("BENCH_DEVICE").unwrap_or_else(|_| "flex".into());
+    let dev = device(&backend).expect("BENCH_DEVICE names a backend built in");
+    let ad = dev.clone().autodiff();
+    let cfg = ResNetConfig::new();
+    let (h, w) = (cfg.height, cfg.width);
+    dev.seed(0);
+    let net = cfg.init(&dev).expect("the paper's network");
+    let net = Net::ResNet(net);
+    let params = trainable_parameter_count(&net);
+    let Net::ResNet(net) = net else {
+        unreachable!()
+    };
+    let x1 = Tensor::<4>::random([1, 1, h, w], burn::tensor::Distribution::Default, &dev);
+
+    let mut train_net = cfg.init(&ad).expect("the paper's network");
+    let spec = TrainSpec::default();
+    let mut optim = optimiser(&spec);
+    let x6 = Tensor::<4>::random([6, 1, h, w], burn::tensor::Distribution::Default, &ad);
+    let t6 = Tensor::<2>::random([6, 12], burn::tensor::Distribution::Default, &ad);
+    let mut step = |net: deepfly_train::model::ResNet| {
+        let l = (net.forward(x6.clone()) - t6.clone())
+            .powi_scalar(2)
+            .sum()
+            .div_scalar(12.0);
+        let grads = GradientsParams::from_grads(l.backward(), &net);
+        optim.step(1e-6, net, grads)
+    };
+    let sync = |t: Tensor<2>| {
+        // Reading the result back waits for the backend (asynchronous on GPUs).
+        let _ = t.into_data();
+    };
+
+    // Warm-up (allocations, kernels, GPU shader compilation).
+    sync(net.forward(x1.clone()));
+    train_net = step(train_net);
+    sync(train_net.valid().forward(x1.clone()));
+
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/model_torch.py");
+    let (mut bf, mut bs, mut tf, mut ts) = (vec![], vec![], vec![], vec![]);
+    let mut torch: Option<serde_json::Value> = None;
+    for round in 0..rounds {
+        eprintln!("round {}/{rounds}: burn {backend}", round + 1);
+        for _ in 0..forwards {
+            let t = Instant::now();
+            sync(net.forward(x1.clone()));
+            bf.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        for _ in 0..steps {
+            let t = Instant::now();
+            train_net = step(train_net);
+            // The step is done once its new weights exist; fetch one to wait on GPUs.
+            let _ = train_net.fc2.bias.as_ref().map(|b| b.val().into_data());
+            bs.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        eprintln!("round {}/{rounds}: pytorch", round + 1);
+        let out = std::process::Command::new("python3")
+            .arg(&script)
+            .args([forwards.to_string(), steps.to_string(), "2".into()])
+            .output();
+        match out {
+            Ok(o) if o.status.success() => {
+                if let Some(v) = String::from_utf8_lossy(&o.stdout)
+                    .lines()
+                    .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                {
+                    let nums = |k: &str| -> Vec<f64> {
+                        v[k].as_array()
+                            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+                            .unwrap_or_default()
+                    };
+                    tf.extend(nums("forward_ms"));
+                    ts.extend(nums("step_ms"));
+                    torch = Some(v);
+                }
+            }
+            Ok(o) => eprintln!(
+                "PyTorch peer failed: {}",
+                String::from_utf8_lossy(&o.stderr)
+            ),
+            Err(e) => eprintln!("PyTorch peer not run: {e}"),
+        }
+    }
+    let (bf, bs, tf, ts) = (median(bf), median(bs), median(tf), median(ts));
+    let torch_params = torch.as_ref().and_then(|v| v["parameters"].as_u64());
+    if let Some(p) = torch_params {
+        assert_eq!(
+            p as usize, params,
+            "PyTorch's network has another parameter count: not the same architecture"
+        );
+    }
+    let ratio = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(a, b)| a / b);
+    let ips = |ms: Option<f64>| ms.map(|m| 6.0 / (m / 1e3));
+    let report = serde_json::json!({
+        "network": "ResNet-51 (paper §4.1), 640x368, ResNetConfig defaults",
+        "trainable_parameters": params,
+        "burn": {
+            "backend": backend,
+            "forward_batch1_ms": bf,
+            "step_batch6_ms": bs,
+            "train_images_per_s": ips(bs),
+        },
+        "pytorch": torch.as_ref().map(|v| serde_json::json!({
+            "version": v["torch"],
+            "threads": v["threads"],
+            "forward_batch1_ms": tf,
+            "step_batch6_ms": ts,
+            "train_images_per_s": ips(ts),
+        })),
+        "ratio_forward": ratio(bf, tf),
+        "ratio_step": ratio(bs, ts),
+        "target_ratio_step": 1.5,
+        "rounds": rounds,
+        "forwards_per_round": forwards,
+        "steps_per_round": steps,
+    });
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/bench");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(
+        dir.join("model.json"),
+        serde_json::to_string_pretty(&report).unwrap(),
+    )
+    .unwrap();
+    let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.1}"));
+    let r = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.2}x"));
+    let md = format!(
+        "# ResNet-51 at 640x368 ({params} trainable parameters)\n\n\
+         Medians of {n_f} forward passes and {n_s} training steps per side, {rounds} interleaved \
+         rounds. Burn 0.22.1 backend `{backend}`; PyTorch {tv} CPU, 2 threads.\n\n\
+         | | Burn | PyTorch | Burn / PyTorch |\n|---|---|---|---|\n\
+         | forward, batch 1 (ms) | {} | {} | {} |\n\
+         | training step, batch 6 (ms) | {} | {} | {} |\n\
+         | training images/s | {} | {} | |\n\n\
+         Target: training step within 1.5x of PyTorch.\n",
+        f(bf),
+        f(tf),
+        r(ratio(bf, tf)),
+        f(bs),
+        f(ts),
+        r(ratio(bs, ts)),
+        f(ips(bs)),
+        f(ips(ts)),
+        n_f = forwards * rounds,
+        n_s = steps * rounds,
+        tv = torch
+            .as_ref()
+            .map_or("(not run)".to_string(), |v| v["torch"].to_string()),
+    );
+    std::fs::write(dir.join("model.md"), &md).unwrap();
+    println!("{md}");
+}
