@@ -3,10 +3,13 @@
 use crate::eval::{EvalStats, evaluate};
 use crate::model::Net;
 use crate::progress::Progress;
-use crate::train::{TrainConfig, batch_ids, describe, device, load_batch, loss, optimiser};
+use crate::train::{
+    Batch, Head, TrainConfig, batch_ids, describe, devices, load_batch, loss, optimiser,
+};
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
-use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::prelude::Device;
 use deepfly_core::atomic::write_atomic;
 use deepfly_core::dataset::Dataset;
 use serde::{Deserialize, Serialize};
@@ -102,8 +105,10 @@ pub fn fit(a: &FitArgs) -> Result<FitReport> {
     }
     remove_temp_dirs(run)?;
 
-    let plain = device(&cfg.train.device)?;
+    let all = devices(&cfg.train.device)?;
+    let plain = all[0].clone();
     let ad = plain.clone().autodiff();
+    let workers: Vec<Device> = all.iter().map(|d| d.clone().autodiff()).collect();
     // He initialisation from the run's seed. Burn's generator is per device, shared by the
     // process: the lock keeps two runs in one process (tests) from drawing in between.
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -162,13 +167,10 @@ pub fn fit(a: &FitArgs) -> Result<FitReport> {
         for (i, batch) in rx {
             let batch = batch?;
             let lr = cfg.train.lr(i);
-            let out = model.forward(batch.input_tensor(h, w, &ad));
-            let l = loss(cfg.model.head, out, &batch, &ad);
-            let lv = l.clone().into_scalar::<f32>() as f64;
+            let (lv, grads) = gradients(&model, &batch, cfg.model.head, &workers, (h, w))?;
             if !lv.is_finite() {
                 bail!("loss is {lv} at iteration {i} (lr {lr:e}): training diverged");
             }
-            let grads = GradientsParams::from_grads(l.backward(), &model);
             model = optim.step(lr, model, grads);
             report.first_loss.get_or_insert(lv);
             report.last_loss = Some(lv);
@@ -242,6 +244,58 @@ pub fn fit(a: &FitArgs) -> Result<FitReport> {
         );
     }
     Ok(report)
+}
+
+/// The loss of `batch` and its gradients on the main device (`devices[0]`). With several
+/// devices the batch is split between them, each runs a copy of the model in its own thread
+/// (as burn-train's multi-device step does), and the gradients are summed on the main one:
+/// each part's loss is scaled by its share of the batch, so the sum is the whole batch's loss
+/// and gradient. Batch norm sees each part's statistics, and the running statistics kept are
+/// the main device's part's (as PyTorch's DistributedDataParallel without SyncBatchNorm).
+fn gradients(
+    model: &Net,
+    batch: &Batch,
+    head: Head,
+    devices: &[Device],
+    (h, w): (usize, usize),
+) -> Result<(f64, GradientsParams)> {
+    let part = |m: &Net, b: &Batch, dev: &Device| -> (f64, GradientsParams) {
+        let l = loss(head, m.forward(b.input_tensor(h, w, dev)), b, dev)
+            .mul_scalar(b.n as f64 / batch.n as f64);
+        let lv = l.clone().into_scalar::<f32>() as f64;
+        (lv, GradientsParams::from_grads(l.backward(), m))
+    };
+    if devices.len() == 1 {
+        return Ok(part(model, batch, &devices[0]));
+    }
+    let parts = batch.split(devices.len());
+    let results: Vec<(f64, GradientsParams)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = parts
+            .iter()
+            .zip(devices)
+            .map(|(b, dev)| {
+                let m = model.clone().fork(dev);
+                scope.spawn(move || {
+                    let (lv, g) = part(&m, b, dev);
+                    (lv, g.to_device(&devices[0], &m))
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("a training worker panicked"))
+            })
+            .collect::<Result<_>>()
+    })?;
+    let mut acc = GradientsAccumulator::<Net>::new();
+    let mut total = 0.0;
+    for (lv, g) in results {
+        total += lv;
+        acc.accumulate(model, g);
+    }
+    Ok((total, acc.grads()))
 }
 
 /// metrics.csv, cut back to the rows up to `start` when resuming (later rows belong to
@@ -410,4 +464,83 @@ fn remove_temp_dirs(run: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::VggConfig;
+    use deepfly_core::target::TARGET_LEN;
+
+    /// Splitting a batch between two devices gives the whole batch's loss and gradient: the
+    /// parts' losses are scaled by their share and their gradients summed. Checked on a tiny
+    /// VGG (no batch norm, whose per-part statistics would differ by design) against one
+    /// device, on two handles of the CPU device.
+    #[test]
+    fn data_parallel_gradients_equal_the_whole_batch() {
+        let dev = Device::flex().autodiff();
+        dev.seed(3);
+        let net = Net::Vgg(
+            VggConfig::new()
+                .with_groups(vec![1, 1])
+                .with_channels(vec![4, 4])
+                .with_hidden(8)
+                .init(&dev)
+                .unwrap(),
+        );
+        let (h, w) = (16, 24);
+        let n = 5;
+        let batch = Batch {
+            input: (0..n * h * w)
+                .map(|i| ((i * 37) % 101) as f32 / 101.0)
+                .collect(),
+            targets: (0..n * TARGET_LEN)
+                .map(|i| ((i * 13) % 7) as f32 / 7.0)
+                .collect(),
+            counts: vec![1; n],
+            n,
+        };
+        let (l1, g1) = gradients(
+            &net,
+            &batch,
+            Head::Boxes,
+            std::slice::from_ref(&dev),
+            (h, w),
+        )
+        .unwrap();
+        let two = [dev.clone(), Device::flex().autodiff()];
+        let (l2, g2) = gradients(&net, &batch, Head::Boxes, &two, (h, w)).unwrap();
+        assert!((l1 - l2).abs() <= 1e-5 * l1.abs(), "loss {l1} vs {l2}");
+        let Net::Vgg(v) = &net else { unreachable!() };
+        fn flat<const D: usize>(g: &GradientsParams, id: burn::module::ParamId) -> Vec<f32> {
+            g.get::<D>(id)
+                .expect("a gradient")
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        }
+        let pairs = [
+            (
+                flat::<2>(&g1, v.fc3.weight.id),
+                flat::<2>(&g2, v.fc3.weight.id),
+            ),
+            (
+                flat::<2>(&g1, v.fc1.weight.id),
+                flat::<2>(&g2, v.fc1.weight.id),
+            ),
+            (
+                flat::<4>(&g1, v.convs[0].weight.id),
+                flat::<4>(&g2, v.convs[0].weight.id),
+            ),
+        ];
+        for (a, b) in &pairs {
+            assert_eq!(a.len(), b.len());
+            let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+            // Not vacuous: the gradients are not all zero.
+            assert!(scale > 1e-6, "zero gradient");
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() <= 1e-4 * scale, "gradient {x} vs {y}");
+            }
+        }
+    }
 }

@@ -151,7 +151,8 @@ pub struct TrainSpec {
     pub val_every: u64,
     /// A metrics line every this many iterations.
     pub log_every: u64,
-    /// "flex" (CPU), or "wgpu" / "cuda" in builds with those features.
+    /// "flex" (CPU), or "wgpu" / "cuda" (or "cuda:1"…) in builds with those features;
+    /// several separated by commas train data-parallel (the batch split between them).
     pub device: String,
     pub schedule: Vec<Phase>,
 }
@@ -271,24 +272,56 @@ impl TrainConfig {
         if self.model.arch == Arch::Resnet51 {
             self.model.resnet().shapes()?;
         }
+        let n = t.device.split(',').count();
+        if n > t.batch {
+            bail!(
+                "train.device names {n} devices for a batch of {}: each needs at least one map",
+                t.batch
+            );
+        }
         Ok(())
     }
 }
 
-/// The device named by `train.device`.
+/// One device: `flex` (or `cpu`), `wgpu` / `wgpu:N` (the N-th discrete GPU), `cuda` /
+/// `cuda:N`; GPU names only in builds with those features.
 pub fn device(name: &str) -> Result<Device> {
-    match name {
+    let (kind, index) = match name.trim().split_once(':') {
+        Some((k, i)) => {
+            let i: usize = i
+                .parse()
+                .map_err(|_| anyhow::anyhow!("device `{name}`: `{i}` is not a device index"))?;
+            (k, Some(i))
+        }
+        None => (name.trim(), None),
+    };
+    #[cfg(not(any(feature = "wgpu", feature = "cuda")))]
+    let _ = index;
+    match kind {
         "flex" | "cpu" => Ok(Device::flex()),
         #[cfg(feature = "wgpu")]
-        "wgpu" => Ok(Device::wgpu(Default::default())),
+        "wgpu" => Ok(match index {
+            Some(i) => Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i)),
+            None => Device::wgpu(Default::default()),
+        }),
         #[cfg(feature = "cuda")]
-        "cuda" => Ok(Device::cuda(0)),
+        "cuda" => Ok(Device::cuda(index.unwrap_or(0))),
         other => bail!(
             "train.device `{other}` is not available in this build (flex{}{})",
             if cfg!(feature = "wgpu") { ", wgpu" } else { "" },
             if cfg!(feature = "cuda") { ", cuda" } else { "" }
         ),
     }
+}
+
+/// The devices of `train.device`: one name, or several separated by commas
+/// (`"cuda:0,cuda:1"`) for data-parallel training, the first being the main one.
+pub fn devices(spec: &str) -> Result<Vec<Device>> {
+    let d: Vec<Device> = spec.split(',').map(device).collect::<Result<_>>()?;
+    if d.is_empty() {
+        bail!("train.device is empty");
+    }
+    Ok(d)
 }
 
 /// One batch, ready for the device.
@@ -371,6 +404,27 @@ pub fn load_batch(
 }
 
 impl Batch {
+    /// `parts` consecutive sub-batches, sizes differing by at most one, none empty (fewer
+    /// when the batch is smaller than `parts`).
+    pub fn split(&self, parts: usize) -> Vec<Batch> {
+        let (n, parts) = (self.n, parts.clamp(1, self.n.max(1)));
+        let per = |k: usize| n / parts + usize::from(k < n % parts);
+        let px = self.input.len().checked_div(n).unwrap_or(0);
+        let mut out = Vec::with_capacity(parts);
+        let mut at = 0;
+        for k in 0..parts {
+            let m = per(k);
+            out.push(Batch {
+                input: self.input[at * px..(at + m) * px].to_vec(),
+                targets: self.targets[at * TARGET_LEN..(at + m) * TARGET_LEN].to_vec(),
+                counts: self.counts[at..at + m].to_vec(),
+                n: m,
+            });
+            at += m;
+        }
+        out
+    }
+
     pub fn input_tensor(&self, h: usize, w: usize, device: &Device) -> Tensor<4> {
         Tensor::from_data(
             TensorData::new(self.input.clone(), [self.n, 1, h, w]),
@@ -421,6 +475,42 @@ mod tests {
     use super::*;
 
     /// The paper's schedule as configs/resnet51.toml interprets it (values by hand).
+    /// Sub-batches for data-parallel training: contiguous, sizes differing by at most one.
+    #[test]
+    fn batches_split_contiguously() {
+        let b = Batch {
+            input: (0..6 * 2).map(|v| v as f32).collect(),
+            targets: (0..6 * TARGET_LEN).map(|v| v as f32).collect(),
+            counts: (0..6).collect(),
+            n: 6,
+        };
+        let sizes = |p: usize| b.split(p).iter().map(|s| s.n).collect::<Vec<_>>();
+        assert_eq!(sizes(1), [6]);
+        assert_eq!(sizes(2), [3, 3]);
+        assert_eq!(sizes(4), [2, 2, 1, 1]);
+        assert_eq!(sizes(9), [1; 6]);
+        let parts = b.split(4);
+        assert_eq!(parts[1].counts, [2, 3]);
+        assert_eq!(parts[1].input, [4.0, 5.0, 6.0, 7.0]);
+        assert_eq!(parts[3].targets[0], (5 * TARGET_LEN) as f32);
+    }
+
+    #[test]
+    fn device_names() {
+        assert_eq!(devices("flex").unwrap().len(), 1);
+        assert_eq!(devices("flex, flex").unwrap().len(), 2);
+        let e = devices("flex:x").unwrap_err().to_string();
+        assert!(e.contains("`x` is not a device index"), "{e}");
+        if !cfg!(feature = "cuda") {
+            let e = devices("flex,cuda:1").unwrap_err().to_string();
+            assert!(e.contains("`cuda` is not available"), "{e}");
+        }
+        let mut c = TrainConfig::default();
+        c.train.device = ["flex"; 7].join(",");
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("7 devices for a batch of 6"), "{e}");
+    }
+
     #[test]
     fn paper_schedule() {
         let t = TrainSpec::default();

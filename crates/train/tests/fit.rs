@@ -163,6 +163,37 @@ fn resume_continues_where_it_stopped() {
     assert_eq!(names.len(), 2, "{names:?}");
 }
 
+/// `train.device = "flex,flex"`: the data-parallel path (the batch split between two device
+/// handles, gradients summed; equality with one device is a unit test in fit.rs) runs end to
+/// end, lowers the loss and checkpoints.
+#[test]
+fn trains_on_two_devices() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = subset(dir.path(), 8);
+    let cfg = config(
+        dir.path(),
+        &ds,
+        &[
+            ("iterations = 300", "iterations = 40"),
+            ("device = \"flex\"", "device = \"flex,flex\""),
+            ("mirror_probability = 0.5", "mirror_probability = 0.0"),
+            ("smooth_probability = 0.5", "smooth_probability = 0.0"),
+        ],
+    );
+    let run = dir.path().join("run");
+    let r = fit(&FitArgs {
+        config: Some(&cfg),
+        run: &run,
+        resume: false,
+        stop_at: None,
+    })
+    .unwrap();
+    assert_eq!(r.iterations, 40);
+    let (first, last) = (r.first_loss.unwrap(), r.last_loss.unwrap());
+    assert!(last < 0.5 * first, "loss {first} → {last}");
+    assert_eq!(latest_checkpoint(&run).unwrap().unwrap().1.iterations, 40);
+}
+
 #[test]
 fn bad_input_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
