@@ -101,7 +101,14 @@ pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
         parameters: net.num_params(),
         trainable_parameters: trainable_parameter_count(&net),
         tensors,
-        source: dir.display().to_string(),
+        // The run's folder name and the checkpoint, not machine paths.
+        source: {
+            let name = |p: &Path| {
+                p.file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+            };
+            format!("{}/{}", name(run), name(&dir))
+        },
     };
     write_atomic(out, &bytes).with_context(|| format!("writing {}", out.display()))?;
     let json = out.with_extension("json");
@@ -109,6 +116,66 @@ pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
     j.push(b'\n');
     write_atomic(&json, &j).with_context(|| format!("writing {}", json.display()))?;
     Ok(side)
+}
+
+/// Reads an exported model (`model.safetensors` and the `model.json` beside it) back into a
+/// Burn network (validation mode, on `dev`): the inverse of [`export`]. Every tensor the
+/// sidecar's architecture needs must be there, with its shape, and finite.
+pub fn import(path: &Path, dev: &Device) -> Result<(Sidecar, Net)> {
+    let json = path.with_extension("json");
+    let text = std::fs::read_to_string(&json).with_context(|| {
+        format!(
+            "reading {} (the sidecar of {})",
+            json.display(),
+            path.display()
+        )
+    })?;
+    let side: Sidecar = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a deepfly model sidecar", json.display()))?;
+    if side.format != "deepfly-model" || side.version != 1 {
+        bail!(
+            "{}: format {:?} version {} (this build reads deepfly-model version 1)",
+            json.display(),
+            side.format,
+            side.version
+        );
+    }
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not a safetensors file: {e}", path.display()))?;
+    for (name, view) in st.tensors() {
+        if view.dtype() != safetensors::Dtype::F32 {
+            bail!(
+                "{}: tensor {name} is {:?}, not F32",
+                path.display(),
+                view.dtype()
+            );
+        }
+        let bad = view
+            .data()
+            .chunks_exact(4)
+            .position(|c| !f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite());
+        if let Some(i) = bad {
+            bail!(
+                "{}: tensor {name} has a non-finite value at {i}",
+                path.display()
+            );
+        }
+    }
+    let mut net = side.model.init(dev)?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).skip_enum_variants(true);
+    let applied = net
+        .load_from(&mut store)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    if !applied.missing.is_empty() || !applied.errors.is_empty() {
+        let missing: Vec<&str> = applied.missing.iter().map(|(p, _)| p.as_str()).collect();
+        bail!(
+            "{}: does not fit the sidecar's network (missing {missing:?}, errors {:?})",
+            path.display(),
+            applied.errors
+        );
+    }
+    Ok((side, net.valid()))
 }
 
 /// Scores of a run on a dataset split, next to the predict-the-mean baseline.

@@ -276,6 +276,58 @@ fn export_is_read_by_python_safetensors() {
     );
     let (_, net, _, _) =
         deepfly_train::export::open_run(&run, deepfly_train::export::Which::Last).unwrap();
+    // Read back into Burn (the inverse of export): the same outputs on the same input.
+    {
+        use burn::prelude::*;
+        let dev = Device::flex();
+        let (side2, back) = deepfly_train::export::import(&out, &dev).unwrap();
+        assert_eq!(side2, side);
+        let x = Tensor::<4>::from_data(
+            TensorData::new(
+                (0..92 * 160)
+                    .map(|i| (i % 251) as f32 / 255.0)
+                    .collect::<Vec<f32>>(),
+                [1, 1, 92, 160],
+            ),
+            &dev,
+        );
+        let a: Vec<f32> = net.forward(x.clone()).into_data().try_to_vec().unwrap();
+        let b: Vec<f32> = back.forward(x).into_data().try_to_vec().unwrap();
+        assert_eq!(a, b);
+        // Bad files: a clear error naming the file and the problem.
+        let bytes = fs::read(&out).unwrap();
+        let cut = dir.path().join("cut.safetensors");
+        fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+        fs::copy(out.with_extension("json"), cut.with_extension("json")).unwrap();
+        let e = format!(
+            "{:#}",
+            deepfly_train::export::import(&cut, &dev).unwrap_err()
+        );
+        assert!(
+            e.contains("cut.safetensors") && e.contains("not a safetensors file"),
+            "{e}"
+        );
+        // A NaN as the second number of fc2.bias.
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let start =
+            st.tensor("fc2.bias").unwrap().data().as_ptr() as usize - bytes.as_ptr() as usize;
+        let mut nan = bytes.clone();
+        nan[start + 4..start + 8].copy_from_slice(&f32::NAN.to_le_bytes());
+        let bad = dir.path().join("nan.safetensors");
+        fs::write(&bad, &nan).unwrap();
+        fs::copy(out.with_extension("json"), bad.with_extension("json")).unwrap();
+        let e = format!(
+            "{:#}",
+            deepfly_train::export::import(&bad, &dev).unwrap_err()
+        );
+        assert!(e.contains("fc2.bias has a non-finite value at 1"), "{e}");
+        fs::remove_file(bad.with_extension("json")).unwrap();
+        let e = format!(
+            "{:#}",
+            deepfly_train::export::import(&bad, &dev).unwrap_err()
+        );
+        assert!(e.contains("nan.json"), "{e}");
+    }
     let total: f64 = {
         use burn::store::ModuleSnapshot;
         net.collect(None, None, true)
