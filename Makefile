@@ -6,7 +6,7 @@
 CARGO ?= cargo
 DEMO_OUT ?= target/demo
 
-.PHONY: all demo test fmt clippy unit bench sample clean
+.PHONY: all demo test fmt clippy unit bench sample model clean
 
 all: test
 
@@ -32,6 +32,19 @@ unit:
 # Re-creates the checked-in sample (a test checks that this reproduces it byte for byte).
 sample:
 	$(CARGO) run -p deepfly-train --bin dftrain -- data synth --env all --count 30 --seed 7 -o datasets/sample --val-every 6 --unlabelled 4 --force
+
+# Re-creates models/ (models/README.md): 1,500 synthetic maps, configs/demo.toml, export, eval.
+MODEL_RUN ?= runs/demo
+model:
+	$(CARGO) build -p deepfly-train --bin dftrain --locked
+	./target/debug/dftrain data synth --env all --count 1500 --seed 11 -o datasets/synth-1500 --val-every 10
+	rm -rf $(MODEL_RUN)
+	./target/debug/dftrain fit configs/demo.toml --run $(MODEL_RUN)
+	mkdir -p models
+	./target/debug/dftrain export $(MODEL_RUN) -o models/demo.safetensors
+	./target/debug/dftrain eval $(MODEL_RUN) --split val --gallery models/demo-val.png --json > models/eval-synth-val.json
+	./target/debug/dftrain eval $(MODEL_RUN) --data datasets/sample --json > models/eval-sample.json
+	cp $(MODEL_RUN)/curves.png models/demo-curves.png
 
 bench:
 	python3 -c "import numpy" 2>/dev/null || python3 -m pip install --quiet numpy

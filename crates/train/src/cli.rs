@@ -256,11 +256,12 @@ pub fn run() -> anyhow::Result<ExitCode> {
                     "{} ({}) on {} maps of {}",
                     r.run, r.checkpoint, m.maps, r.dataset
                 );
+                let f = |v: Option<f64>| v.map_or("-".into(), |b| format!("{b:.4}"));
                 println!(
-                    "loss {:.4} (predict-the-mean baseline {})",
+                    "loss {:.4} (predict-the-mean baseline {}, best constant for these maps {})",
                     m.loss,
-                    r.mean_baseline_loss
-                        .map_or("-".into(), |b| format!("{b:.4}"))
+                    f(r.mean_baseline_loss),
+                    f(r.best_constant_loss)
                 );
                 println!(
                     "count accuracy {:.3}  slot IoU {:.3}  order failures {:.3}  waypoint success {:.3}  mirror IoU {:.3}",

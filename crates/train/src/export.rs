@@ -19,7 +19,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use deepfly_core::atomic::write_atomic;
 use deepfly_core::dataset::Dataset;
 use deepfly_core::disparity::NormaliseConfig;
-use deepfly_core::target::TargetConfig;
+use deepfly_core::target::{TARGET_LEN, TargetConfig};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -188,6 +188,9 @@ pub struct EvalReport {
     pub model: EvalStats,
     /// The loss of always predicting the mean target of the run's training split.
     pub mean_baseline_loss: Option<f64>,
+    /// The loss of the best constant prediction for these very maps (their own mean target):
+    /// a bound no input-blind network can beat, even one fitted to this set.
+    pub best_constant_loss: Option<f64>,
 }
 
 pub fn eval(
@@ -210,7 +213,7 @@ pub fn eval(
         );
     }
     let (stats, preds) = evaluate(&net, &ds, &cfg, &ids, &dev)?;
-    let baseline = mean_baseline(&cfg, &ids, &ds)?;
+    let (baseline, best_constant) = mean_baseline(&cfg, &ids, &ds)?;
     if let Some(g) = gallery {
         write_gallery(&ds, &preds, g)?;
     }
@@ -221,14 +224,19 @@ pub fn eval(
         split: split.map(str::to_string),
         model: stats,
         mean_baseline_loss: baseline,
+        best_constant_loss: best_constant,
     })
 }
 
-/// Euclidean loss on `ids` of the constant prediction = mean target of the run's training
-/// split (boxes head only).
-fn mean_baseline(cfg: &TrainConfig, ids: &[String], ds: &Dataset) -> Result<Option<f64>> {
+/// Euclidean loss on `ids` of two constant predictions: the mean target of the run's
+/// training split, and the mean target of `ids` themselves (boxes head only).
+fn mean_baseline(
+    cfg: &TrainConfig,
+    ids: &[String],
+    ds: &Dataset,
+) -> Result<(Option<f64>, Option<f64>)> {
     if cfg.model.head != crate::train::Head::Boxes {
-        return Ok(None);
+        return Ok((None, None));
     }
     let train = Dataset::open(&cfg.data.dataset)?;
     let aug = deepfly_core::augment::Augmentation::default();
@@ -238,26 +246,37 @@ fn mean_baseline(cfg: &TrainConfig, ids: &[String], ds: &Dataset) -> Result<Opti
         .iter()
         .map(|s| s.id.clone())
         .collect();
-    if train_ids.is_empty() {
-        return Ok(None);
-    }
-    let mut mean = [0f64; deepfly_core::target::TARGET_LEN];
-    for id in &train_ids {
-        for (m, v) in mean.iter_mut().zip(target(&train, id)?) {
-            *m += v as f64 / train_ids.len() as f64;
+    let mean_of = |d: &Dataset, ids: &[String]| -> Result<[f64; TARGET_LEN]> {
+        let mut mean = [0f64; TARGET_LEN];
+        for id in ids {
+            for (m, v) in mean.iter_mut().zip(target(d, id)?) {
+                *m += v as f64 / ids.len() as f64;
+            }
         }
-    }
-    let mut l = 0.0;
-    for id in ids {
-        let t = target(ds, id)?;
-        l += mean
+        Ok(mean)
+    };
+    let targets: Vec<deepfly_core::target::Target> = ids
+        .iter()
+        .map(|id| target(ds, id))
+        .collect::<Result<_, _>>()?;
+    let loss_of = |mean: &[f64; TARGET_LEN]| {
+        targets
             .iter()
-            .zip(t)
-            .map(|(m, v)| (m - v as f64).powi(2))
+            .map(|t| {
+                mean.iter()
+                    .zip(t)
+                    .map(|(m, &v)| (m - v as f64).powi(2))
+                    .sum::<f64>()
+                    / 2.0
+            })
             .sum::<f64>()
-            / 2.0;
+            / ids.len() as f64
+    };
+    let own = loss_of(&mean_of(ds, ids)?);
+    if train_ids.is_empty() {
+        return Ok((None, Some(own)));
     }
-    Ok(Some(l / ids.len() as f64))
+    Ok((Some(loss_of(&mean_of(&train, &train_ids)?)), Some(own)))
 }
 
 fn write_gallery(ds: &Dataset, preds: &[Prediction], out: &Path) -> Result<()> {

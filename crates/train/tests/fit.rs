@@ -274,6 +274,29 @@ fn export_is_read_by_python_safetensors() {
             .iter()
             .any(|(n, s)| n == "fc2.weight" && s == &[32, 12])
     );
+    // Baselines: on the training split itself the training mean is the best constant; on
+    // other maps the maps' own mean can only do better (it minimises the squared error).
+    let ev = |split| {
+        deepfly_train::export::eval(
+            &run,
+            None,
+            Some(split),
+            deepfly_train::export::Which::Last,
+            None,
+        )
+        .unwrap()
+    };
+    let (tr, va) = (ev("train"), ev("val"));
+    let (a, b) = (
+        tr.mean_baseline_loss.unwrap(),
+        tr.best_constant_loss.unwrap(),
+    );
+    assert!((a - b).abs() <= 1e-9 * a, "{a} vs {b}");
+    let (a, b) = (
+        va.mean_baseline_loss.unwrap(),
+        va.best_constant_loss.unwrap(),
+    );
+    assert!(b < a && b > 0.0, "{a} vs {b}");
     let (_, net, _, _) =
         deepfly_train::export::open_run(&run, deepfly_train::export::Which::Last).unwrap();
     // Read back into Burn (the inverse of export): the same outputs on the same input.
