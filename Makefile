@@ -35,15 +35,16 @@ sample:
 
 # Re-creates models/ (models/README.md): 1,500 synthetic maps, configs/demo.toml, export, eval.
 MODEL_RUN ?= runs/demo
+DFTRAIN = $(CARGO) run --quiet --locked -p deepfly-train --bin dftrain --
 model:
-	$(CARGO) build -p deepfly-train --bin dftrain --locked
-	./target/debug/dftrain data synth --env all --count 1500 --seed 11 -o datasets/synth-1500 --val-every 10
+	# A finished dataset has its manifest; an interrupted one resumes.
+	test -f datasets/synth-1500/manifest.json || $(DFTRAIN) data synth --env all --count 1500 --seed 11 -o datasets/synth-1500 --val-every 10
 	rm -rf $(MODEL_RUN)
-	./target/debug/dftrain fit configs/demo.toml --run $(MODEL_RUN)
+	$(DFTRAIN) fit configs/demo.toml --run $(MODEL_RUN)
 	mkdir -p models
-	./target/debug/dftrain export $(MODEL_RUN) -o models/demo.safetensors
-	./target/debug/dftrain eval $(MODEL_RUN) --split val --gallery models/demo-val.png --json > models/eval-synth-val.json
-	./target/debug/dftrain eval $(MODEL_RUN) --data datasets/sample --json > models/eval-sample.json
+	$(DFTRAIN) export $(MODEL_RUN) -o models/demo.safetensors
+	$(DFTRAIN) eval $(MODEL_RUN) --split val --json > models/eval-synth-val.json
+	$(DFTRAIN) eval $(MODEL_RUN) --data datasets/sample --gallery models/demo-sample.png --json > models/eval-sample.json
 	cp $(MODEL_RUN)/curves.png models/demo-curves.png
 
 bench:

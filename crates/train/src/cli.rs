@@ -264,12 +264,13 @@ pub fn run() -> anyhow::Result<ExitCode> {
                     f(r.best_constant_loss)
                 );
                 println!(
-                    "count accuracy {:.3}  slot IoU {:.3}  order failures {:.3}  waypoint success {:.3}  mirror IoU {:.3}",
+                    "count accuracy {:.3}  slot IoU {:.3}  order failures {:.3}  waypoint success {:.3}  mirror IoU {:.3} (unmirrored {:.3})",
                     m.count_accuracy,
                     m.slot_iou,
                     m.order_failure_rate,
                     m.waypoint_success,
-                    m.mirror_iou
+                    m.mirror_iou,
+                    m.mirror_iou_unmirrored
                 );
             }
             Ok(ExitCode::SUCCESS)

@@ -32,6 +32,10 @@ pub struct EvalStats {
     /// one and not the other scores 0, two empty predictions 1). Training mirrors maps
     /// (§4.3), so a network that learnt the task, not the data set, scores near 1.
     pub mirror_iou: f64,
+    /// The same against the prediction as it is, not mirrored back: a network blind to its
+    /// input scores 1 here and an equivariant one scores below `mirror_iou` (scenes are not
+    /// symmetric), so `mirror_iou > mirror_iou_unmirrored` is the equivariance check.
+    pub mirror_iou_unmirrored: f64,
 }
 
 /// One map's prediction, for galleries.
@@ -54,12 +58,17 @@ fn iou(a: &NavBox, b: &NavBox) -> f64 {
 /// Slot-wise IoU of `mirror(prediction)` and `prediction_of_mirror`, averaged over the
 /// slots either fills; 1 when both are empty.
 pub fn mirror_agreement(prediction: &[NavBox], of_mirror: &[NavBox], width: u32) -> f64 {
-    let p = mirror_boxes(prediction, width);
-    let n = p.len().max(of_mirror.len());
+    slot_agreement(&mirror_boxes(prediction, width), of_mirror)
+}
+
+/// Slot-wise IoU of two box lists, averaged over the slots either fills; 1 when both are
+/// empty.
+fn slot_agreement(a: &[NavBox], b: &[NavBox]) -> f64 {
+    let n = a.len().max(b.len());
     if n == 0 {
         return 1.0;
     }
-    p.iter().zip(of_mirror).map(|(a, b)| iou(a, b)).sum::<f64>() / n as f64
+    a.iter().zip(b).map(|(a, b)| iou(a, b)).sum::<f64>() / n as f64
 }
 
 /// Runs `net` (validation mode) over `ids` in batches and scores it.
@@ -128,8 +137,11 @@ pub fn evaluate(
                     let order_ok = d.check_order().is_ok();
                     s.order_failure_rate += (!order_ok) as u8 as f64;
                     let boxes = d.boxes();
-                    s.mirror_iou += decode(&mirrored[j * k..(j + 1) * k], frame, &cfg.target)
-                        .map_or(0.0, |m| mirror_agreement(&boxes, &m.boxes(), frame.width));
+                    if let Ok(m) = decode(&mirrored[j * k..(j + 1) * k], frame, &cfg.target) {
+                        let m = m.boxes();
+                        s.mirror_iou += mirror_agreement(&boxes, &m, frame.width);
+                        s.mirror_iou_unmirrored += slot_agreement(&boxes, &m);
+                    }
                     s.count_accuracy += (d.count() == truth.len()) as u8 as f64;
                     for (slot, t) in truth.iter().enumerate() {
                         iou_sum += d.slots[slot].map_or(0.0, |p| iou(&p, t));
@@ -159,6 +171,7 @@ pub fn evaluate(
     s.order_failure_rate /= n;
     s.waypoint_success /= n;
     s.mirror_iou /= n;
+    s.mirror_iou_unmirrored /= n;
     s.slot_iou = if iou_n > 0 {
         iou_sum / iou_n as f64
     } else {

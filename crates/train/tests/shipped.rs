@@ -1,0 +1,80 @@
+//! The shipped model (models/demo.safetensors + demo.json, made by `make model`; see
+//! models/README.md) reads back into Burn and has learnt something real: on
+//! datasets/sample — 26 labelled maps of worlds it never saw (synth seed 7; it was trained
+//! on seed 11) — its loss is well below that of the best constant prediction for those very
+//! maps (their own mean target, computed here from the labels).
+
+use burn::prelude::*;
+use deepfly_core::augment::Augmentation;
+use deepfly_core::dataset::Dataset;
+use deepfly_core::target::TARGET_LEN;
+use deepfly_train::eval::evaluate;
+use deepfly_train::export::import;
+use deepfly_train::train::TrainConfig;
+use std::path::{Path, PathBuf};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .unwrap()
+}
+
+#[test]
+fn shipped_model_beats_every_constant_on_unseen_maps() {
+    let dev = Device::flex();
+    let (side, net) = import(&repo().join("models/demo.safetensors"), &dev).unwrap();
+    assert!(
+        std::fs::metadata(repo().join("models/demo.safetensors"))
+            .unwrap()
+            .len()
+            < 5 << 20,
+        "models/ must stay under 5 MB"
+    );
+    let cfg = TrainConfig {
+        model: side.model.clone(),
+        target: side.target,
+        ..TrainConfig::default()
+    };
+    let ds = Dataset::open(repo().join("datasets/sample")).unwrap();
+    let ids: Vec<String> = ds.answered(None).iter().map(|s| s.id.clone()).collect();
+    assert_eq!(ids.len(), 26);
+    let (stats, _) = evaluate(&net, &ds, &cfg, &ids, &dev).unwrap();
+
+    // The best constant: the maps' own mean target; its loss Σ(t − mean)² / 2 per map.
+    let targets: Vec<[f32; TARGET_LEN]> = ids
+        .iter()
+        .map(|id| {
+            ds.example(id, &cfg.target, &Augmentation::default())
+                .unwrap()
+                .target
+        })
+        .collect();
+    let mut mean = [0f64; TARGET_LEN];
+    for t in &targets {
+        for (m, &v) in mean.iter_mut().zip(t) {
+            *m += v as f64 / targets.len() as f64;
+        }
+    }
+    let constant_loss = targets
+        .iter()
+        .map(|t| {
+            t.iter()
+                .zip(&mean)
+                .map(|(&v, m)| (v as f64 - m).powi(2))
+                .sum::<f64>()
+                / 2.0
+        })
+        .sum::<f64>()
+        / targets.len() as f64;
+    // Measured when shipped: 0.157 against 0.237 (models/README.md).
+    assert!(
+        stats.loss < 0.8 * constant_loss,
+        "loss {} vs best constant {constant_loss}",
+        stats.loss
+    );
+
+    // Not asserted: its waypoint success (0.769) equals that of the constant's centred
+    // waypoint on these maps; it has not learnt better waypoints than "straight ahead"
+    // (models/README.md).
+}
