@@ -10,6 +10,7 @@
 //! - [`config`]: TOML config files with precise errors;
 //! - [`atomic`]: atomic writes;
 //! - [`draw`]: maps with boxes and waypoints as pictures;
+//! - [`model`]: the exported-model contract (architecture, sidecar) between dftrain and dfinfer;
 //! - [`shared`]: the workplace's shared data, for tests and benchmarks.
 
 pub mod atomic;
@@ -20,6 +21,7 @@ pub mod convert;
 pub mod dataset;
 pub mod disparity;
 pub mod draw;
+pub mod model;
 pub mod shared;
 pub mod target;
 pub mod waypoint;

@@ -11,7 +11,7 @@
 use crate::eval::{EvalStats, Prediction, evaluate};
 use crate::fit::latest_checkpoint;
 use crate::model::{Net, trainable_parameter_count};
-use crate::train::{ModelSpec, TrainConfig, device};
+use crate::train::{BuildNet, TrainConfig, device};
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::prelude::*;
@@ -19,8 +19,8 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use deepfly_core::atomic::write_atomic;
 use deepfly_core::dataset::Dataset;
 use deepfly_core::disparity::NormaliseConfig;
-use deepfly_core::target::{TARGET_LEN, TargetConfig};
-use serde::{Deserialize, Serialize};
+use deepfly_core::target::TARGET_LEN;
+use serde::Serialize;
 use std::path::{Path, PathBuf};
 
 /// Which checkpoint of a run.
@@ -57,24 +57,7 @@ pub fn open_run(run: &Path, which: Which) -> Result<(TrainConfig, Net, PathBuf, 
     Ok((cfg, net.valid(), dir, dev))
 }
 
-/// `model.json`: what the runtime needs besides the weights.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Sidecar {
-    /// Always "deepfly-model".
-    pub format: String,
-    pub version: u32,
-    pub model: ModelSpec,
-    pub normalise: NormaliseConfig,
-    pub target: TargetConfig,
-    /// Parameters counted as the paper does, and trainable ones.
-    pub parameters: usize,
-    pub trainable_parameters: usize,
-    /// Every tensor: name, shape (dtype float32).
-    pub tensors: Vec<(String, Vec<usize>)>,
-    /// The checkpoint exported.
-    pub source: String,
-}
+pub use deepfly_core::model::Sidecar;
 
 pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
     let (cfg, net, dir, _) = open_run(run, which)?;
@@ -93,8 +76,8 @@ pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
         .collect();
     tensors.sort();
     let side = Sidecar {
-        format: "deepfly-model".into(),
-        version: 1,
+        format: deepfly_core::model::FORMAT.into(),
+        version: deepfly_core::model::VERSION,
         model: cfg.model.clone(),
         normalise: NormaliseConfig::default(),
         target: cfg.target,
@@ -111,7 +94,7 @@ pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
         },
     };
     write_atomic(out, &bytes).with_context(|| format!("writing {}", out.display()))?;
-    let json = out.with_extension("json");
+    let json = deepfly_core::model::sidecar_path(out);
     let mut j = serde_json::to_vec_pretty(&side).expect("sidecars serialise");
     j.push(b'\n');
     write_atomic(&json, &j).with_context(|| format!("writing {}", json.display()))?;
@@ -122,24 +105,7 @@ pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
 /// Burn network (validation mode, on `dev`): the inverse of [`export`]. Every tensor the
 /// sidecar's architecture needs must be there, with its shape, and finite.
 pub fn import(path: &Path, dev: &Device) -> Result<(Sidecar, Net)> {
-    let json = path.with_extension("json");
-    let text = std::fs::read_to_string(&json).with_context(|| {
-        format!(
-            "reading {} (the sidecar of {})",
-            json.display(),
-            path.display()
-        )
-    })?;
-    let side: Sidecar = serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a deepfly model sidecar", json.display()))?;
-    if side.format != "deepfly-model" || side.version != 1 {
-        bail!(
-            "{}: format {:?} version {} (this build reads deepfly-model version 1)",
-            json.display(),
-            side.format,
-            side.version
-        );
-    }
+    let side = deepfly_core::model::read_sidecar(path)?;
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| anyhow::anyhow!("{}: not a safetensors file: {e}", path.display()))?;

@@ -4,7 +4,7 @@ use crate::eval::{EvalStats, evaluate};
 use crate::model::Net;
 use crate::progress::Progress;
 use crate::train::{
-    Batch, Head, TrainConfig, batch_ids, describe, devices, load_batch, loss, optimiser,
+    Batch, BuildNet, Head, TrainConfig, batch_ids, describe, devices, load_batch, loss, optimiser,
 };
 use anyhow::{Context, Result, bail};
 use burn::module::Module;

@@ -32,76 +32,18 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
-/// Which network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Arch {
-    /// The paper's 51-layer residual network.
-    Resnet51,
-    /// The VGG-16 comparison (§4.1).
-    Vgg16,
+pub use deepfly_core::model::{Arch, Head, ModelSpec};
+
+/// Building deepfly-core's [`ModelSpec`] as Burn modules.
+pub trait BuildNet {
+    /// The ResNet configuration of this spec.
+    fn resnet(&self) -> ResNetConfig;
+    /// A freshly initialised network on `device`.
+    fn init(&self, device: &Device) -> Result<Net>;
 }
 
-/// What the network predicts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Head {
-    /// 12 numbers, three boxes (§4.2), Euclidean loss.
-    Boxes,
-    /// The number of boxes as 4 classes (0–3; the paper's §6.1 counting experiment),
-    /// softmax cross-entropy.
-    Count,
-}
-
-/// `[model]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ModelSpec {
-    pub arch: Arch,
-    pub head: Head,
-    /// Input size; maps of another size are resampled to it (targets stay in map pixels).
-    pub width: usize,
-    pub height: usize,
-    /// Network input = grey (0–255) × this. Caffe fed raw grey values (1.0).
-    pub input_scale: f32,
-    /// ResNet: stem channels, blocks per stage, bottleneck widths, stage outputs, average
-    /// pool kernel, hidden units.
-    pub stem: usize,
-    pub layout: Vec<usize>,
-    pub widths: Vec<usize>,
-    pub channels: Vec<usize>,
-    pub avg_pool: usize,
-    pub hidden: usize,
-}
-
-impl Default for ModelSpec {
-    fn default() -> Self {
-        let r = ResNetConfig::new();
-        Self {
-            arch: Arch::Resnet51,
-            head: Head::Boxes,
-            width: r.width,
-            height: r.height,
-            input_scale: 1.0,
-            stem: r.stem,
-            layout: r.layout,
-            widths: r.widths,
-            channels: r.channels,
-            avg_pool: r.avg_pool,
-            hidden: r.hidden,
-        }
-    }
-}
-
-impl ModelSpec {
-    pub fn outputs(&self) -> usize {
-        match self.head {
-            Head::Boxes => TARGET_LEN,
-            Head::Count => 4,
-        }
-    }
-
-    pub fn resnet(&self) -> ResNetConfig {
+impl BuildNet for ModelSpec {
+    fn resnet(&self) -> ResNetConfig {
         ResNetConfig::new()
             .with_width(self.width)
             .with_height(self.height)
@@ -114,8 +56,7 @@ impl ModelSpec {
             .with_outputs(self.outputs())
     }
 
-    /// A freshly initialised network on `device`.
-    pub fn init(&self, device: &Device) -> Result<Net> {
+    fn init(&self, device: &Device) -> Result<Net> {
         Ok(match self.arch {
             Arch::Resnet51 => Net::ResNet(self.resnet().init(device)?),
             Arch::Vgg16 => Net::Vgg(VggConfig::new().with_outputs(self.outputs()).init(device)?),
@@ -493,6 +434,20 @@ mod tests {
         assert_eq!(parts[1].counts, [2, 3]);
         assert_eq!(parts[1].input, [4.0, 5.0, 6.0, 7.0]);
         assert_eq!(parts[3].targets[0], (5 * TARGET_LEN) as f32);
+    }
+
+    /// deepfly-core's default spec (the contract) is the network model.rs defaults to.
+    #[test]
+    fn core_default_spec_is_the_paper_network() {
+        let (a, b) = (ModelSpec::default().resnet(), ResNetConfig::new());
+        assert_eq!(
+            (a.width, a.height, a.stem, a.avg_pool, a.hidden, a.outputs),
+            (b.width, b.height, b.stem, b.avg_pool, b.hidden, b.outputs)
+        );
+        assert_eq!(
+            (a.layout, a.widths, a.channels),
+            (b.layout, b.widths, b.channels)
+        );
     }
 
     #[test]

@@ -1,0 +1,204 @@
+//! The exported-model contract between `dftrain export` (writes) and dfinfer's lean runtime
+//! (reads): `NAME.safetensors` holds the weights, `NAME.json` beside it this module's
+//! [`Sidecar`] — the architecture ([`ModelSpec`], paper §4.1), input size and scale, the
+//! normalisation that made the maps, the target units and decode threshold.
+//!
+//! Tensor names are the Burn module paths of deepfly-train's networks, all float32:
+//!
+//! ```text
+//! ResNet  stem.conv.weight [C, 1, 7, 7]                 stem.bn.{gamma,beta,running_mean,running_var} [C]
+//!         blocks.I.{reduce,conv,expand,projection}.conv.weight [C_out, C_in, k, k]  (+ .bn.* as above)
+//!         fc1.weight [in, out]  fc1.bias [out]  fc2.weight  fc2.bias     (Linear: [in, out], transposed against PyTorch)
+//! VGG     convs.I.weight [C_out, C_in, 3, 3]  convs.I.bias [C_out]  fc1/fc2/fc3 as above
+//! ```
+//!
+//! Convolutions have no bias in the ResNet (batch norm follows each); batch norm is
+//! `gamma · (x − running_mean) / sqrt(running_var + 1e-5) + beta` ([`BN_EPSILON`]).
+
+use crate::disparity::NormaliseConfig;
+use crate::target::{TARGET_LEN, TargetConfig};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// `format` of every sidecar.
+pub const FORMAT: &str = "deepfly-model";
+/// The sidecar version this build reads and writes.
+pub const VERSION: u32 = 1;
+/// Batch norm's epsilon (Burn's and Caffe's default).
+pub const BN_EPSILON: f32 = 1e-5;
+/// Classes of the counting head: 0–3 boxes (§6.1).
+pub const COUNT_CLASSES: usize = 4;
+
+/// Which network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Arch {
+    /// The paper's 51-layer residual network.
+    Resnet51,
+    /// The VGG-16 comparison (§4.1).
+    Vgg16,
+}
+
+/// What the network predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Head {
+    /// 12 numbers, three boxes (§4.2), Euclidean loss.
+    Boxes,
+    /// The number of boxes as 4 classes (0–3; the paper's §6.1 counting experiment),
+    /// softmax cross-entropy.
+    Count,
+}
+
+/// The network: `[model]` of a training config, `model` of a sidecar.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelSpec {
+    pub arch: Arch,
+    pub head: Head,
+    /// Input size; maps of another size are resampled to it (targets stay in map pixels).
+    pub width: usize,
+    pub height: usize,
+    /// Network input = grey (0–255) × this. Caffe fed raw grey values (1.0).
+    pub input_scale: f32,
+    /// ResNet: stem channels, blocks per stage, bottleneck widths, stage outputs, average
+    /// pool kernel, hidden units.
+    pub stem: usize,
+    pub layout: Vec<usize>,
+    pub widths: Vec<usize>,
+    pub channels: Vec<usize>,
+    pub avg_pool: usize,
+    pub hidden: usize,
+}
+
+impl Default for ModelSpec {
+    /// The paper's network at 640x368 (§4.1; 818,656 numbers counting batch norm's running
+    /// statistics).
+    fn default() -> Self {
+        Self {
+            arch: Arch::Resnet51,
+            head: Head::Boxes,
+            width: 640,
+            height: 368,
+            input_scale: 1.0,
+            stem: 64,
+            layout: vec![3, 4, 6, 3],
+            widths: vec![16, 24, 32, 48],
+            channels: vec![64, 96, 128, 64],
+            avg_pool: 7,
+            hidden: 100,
+        }
+    }
+}
+
+impl ModelSpec {
+    /// Numbers the network outputs: 12 (boxes) or 4 (count classes).
+    pub fn outputs(&self) -> usize {
+        match self.head {
+            Head::Boxes => TARGET_LEN,
+            Head::Count => COUNT_CLASSES,
+        }
+    }
+}
+
+/// `NAME.json` beside `NAME.safetensors`: what a runtime needs besides the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sidecar {
+    /// Always [`FORMAT`].
+    pub format: String,
+    pub version: u32,
+    pub model: ModelSpec,
+    pub normalise: NormaliseConfig,
+    pub target: TargetConfig,
+    /// Parameters counted as the paper does, and trainable ones.
+    pub parameters: usize,
+    pub trainable_parameters: usize,
+    /// Every tensor: name, shape (dtype float32).
+    pub tensors: Vec<(String, Vec<usize>)>,
+    /// The checkpoint exported (run folder name / checkpoint).
+    pub source: String,
+}
+
+/// Why a sidecar cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum SidecarError {
+    #[error("reading {path} (the sidecar of the model beside it): {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: not a deepfly model sidecar: {source}")]
+    Parse {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error(
+        "{path}: format {format:?} version {version} (this build reads {FORMAT:?} version {VERSION})"
+    )]
+    Version {
+        path: PathBuf,
+        format: String,
+        version: u32,
+    },
+}
+
+/// The sidecar path of a weights file: `model.safetensors` → `model.json`.
+pub fn sidecar_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+/// Reads and checks the sidecar of `weights`.
+pub fn read_sidecar(weights: &Path) -> Result<Sidecar, SidecarError> {
+    let path = sidecar_path(weights);
+    let text = std::fs::read_to_string(&path).map_err(|source| SidecarError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let side: Sidecar = serde_json::from_str(&text).map_err(|source| SidecarError::Parse {
+        path: path.clone(),
+        source,
+    })?;
+    if side.format != FORMAT || side.version != VERSION {
+        return Err(SidecarError::Version {
+            path,
+            format: side.format,
+            version: side.version,
+        });
+    }
+    Ok(side)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sidecar_errors_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = dir.path().join("m.safetensors");
+        let e = read_sidecar(&w).unwrap_err().to_string();
+        assert!(e.contains("m.json"), "{e}");
+        std::fs::write(dir.path().join("m.json"), "{\"format\": 3}").unwrap();
+        let e = read_sidecar(&w).unwrap_err().to_string();
+        assert!(e.contains("not a deepfly model sidecar"), "{e}");
+        let side = Sidecar {
+            format: "other".into(),
+            version: 1,
+            model: ModelSpec::default(),
+            normalise: NormaliseConfig::default(),
+            target: TargetConfig::default(),
+            parameters: 0,
+            trainable_parameters: 0,
+            tensors: vec![],
+            source: String::new(),
+        };
+        std::fs::write(
+            dir.path().join("m.json"),
+            serde_json::to_string(&side).unwrap(),
+        )
+        .unwrap();
+        let e = read_sidecar(&w).unwrap_err().to_string();
+        assert!(e.contains("format \"other\""), "{e}");
+    }
+}
