@@ -101,6 +101,24 @@ impl ModelSpec {
     }
 }
 
+/// The network input for a map: resampled to the model's size with a triangle filter when it
+/// differs (targets stay in map pixels), grey × `input_scale`; row-major `[height, width]`.
+/// Training and every runtime use this one function, so they feed the network alike.
+pub fn network_input(map: &image::GrayImage, spec: &ModelSpec) -> Vec<f32> {
+    let (w, h) = (spec.width as u32, spec.height as u32);
+    let resized;
+    let map = if map.dimensions() == (w, h) {
+        map
+    } else {
+        resized = image::imageops::resize(map, w, h, image::imageops::FilterType::Triangle);
+        &resized
+    };
+    map.as_raw()
+        .iter()
+        .map(|&g| g as f32 * spec.input_scale)
+        .collect()
+}
+
 /// `NAME.json` beside `NAME.safetensors`: what a runtime needs besides the weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -172,6 +190,22 @@ pub fn read_sidecar(weights: &Path) -> Result<Sidecar, SidecarError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// By hand: a 2x1 map halved to 1x1 with the triangle filter averages the two pixels;
+    /// the same size passes through, scaled.
+    #[test]
+    fn network_input_resamples_and_scales() {
+        let spec = ModelSpec {
+            width: 2,
+            height: 1,
+            input_scale: 0.5,
+            ..ModelSpec::default()
+        };
+        let map = image::GrayImage::from_raw(2, 1, vec![10, 30]).unwrap();
+        assert_eq!(network_input(&map, &spec), [5.0, 15.0]);
+        let half = ModelSpec { width: 1, ..spec };
+        assert_eq!(network_input(&map, &half), [10.0]);
+    }
 
     #[test]
     fn sidecar_errors_name_the_file() {

@@ -306,7 +306,6 @@ pub fn load_batch(
     picks: &[(u64, u64, &str)],
     augment: bool,
 ) -> Result<Batch> {
-    let scale = cfg.model.input_scale;
     let examples: Vec<_> = picks
         .par_iter()
         .map(|&(epoch, idx, id)| {
@@ -328,16 +327,8 @@ pub fn load_batch(
     for e in &examples {
         // The network may take a smaller input than the map (a fast config); targets stay
         // in map coordinates, so only the pixels are resampled.
-        let (w, h) = (cfg.model.width as u32, cfg.model.height as u32);
-        let resized;
-        let map = if e.map.dimensions() == (w, h) {
-            &e.map
-        } else {
-            resized = image::imageops::resize(&e.map, w, h, image::imageops::FilterType::Triangle);
-            &resized
-        };
         b.input
-            .extend(map.as_raw().iter().map(|&g| g as f32 * scale));
+            .extend(deepfly_core::model::network_input(&e.map, &cfg.model));
         b.targets.extend_from_slice(&e.target);
         b.counts.push(e.count as i64);
     }
