@@ -1,4 +1,7 @@
-//! dfinfer: the lean deepfly runtime. Today: dense disparity from a pair of files.
+//! dfinfer: the lean deepfly runtime. Today: dense disparity from a pair of files, and the
+//! network's forward pass without Burn ([`net`]).
+
+pub mod net;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};

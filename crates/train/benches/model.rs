@@ -41,10 +41,10 @@ fn main() {
     let cfg = ResNetConfig::new();
     let (h, w) = (cfg.height, cfg.width);
     dev.seed(0);
-    let net = cfg.init(&dev).expect("the paper's network");
-    let net = Net::ResNet(net);
-    let params = trainable_parameter_count(&net);
-    let Net::ResNet(net) = net else {
+    let model_spec = deepfly_core::model::ModelSpec::default();
+    let net_enum = Net::ResNet(cfg.init(&dev).expect("the paper's network"));
+    let params = trainable_parameter_count(&net_enum);
+    let Net::ResNet(net) = net_enum.clone() else {
         unreachable!()
     };
     let x1 = Tensor::<4>::random([1, 1, h, w], burn::tensor::Distribution::Default, &dev);
@@ -72,6 +72,36 @@ fn main() {
     train_net = step(train_net);
     sync(train_net.valid().forward(x1.clone()));
 
+    // dfinfer's lean runtime (no Burn) on the same weights.
+    let tmp = tempfile::tempdir().expect("a temp folder");
+    let weights = tmp.path().join("paper.safetensors");
+    deepfly_train::export::export_net(
+        &net_enum,
+        &model_spec,
+        Default::default(),
+        &weights,
+        "bench",
+    )
+    .expect("export");
+    let mut lean = deepfly_infer::net::Network::load(&weights).expect("lean load");
+    let x1_values: Vec<f32> = x1
+        .clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .expect("f32 input");
+    let burn_out: Vec<f32> = net
+        .forward(x1.clone())
+        .into_data()
+        .try_to_vec::<f32>()
+        .expect("f32");
+    let lean_out = lean.forward(&x1_values).expect("lean forward");
+    let parity = burn_out
+        .iter()
+        .zip(&lean_out)
+        .map(|(a, b)| (a - b).abs() / (1.0 + a.abs()))
+        .fold(0f32, f32::max);
+    let mut lf = vec![];
+
     let script =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/model_torch.py");
     let (mut bf, mut bs, mut tf, mut ts) = (vec![], vec![], vec![], vec![]);
@@ -82,6 +112,11 @@ fn main() {
             let t = Instant::now();
             sync(net.forward(x1.clone()));
             bf.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        for _ in 0..forwards {
+            let t = Instant::now();
+            let _ = lean.forward(&x1_values).expect("lean forward");
+            lf.push(t.elapsed().as_secs_f64() * 1e3);
         }
         for _ in 0..steps {
             let t = Instant::now();
@@ -118,7 +153,7 @@ fn main() {
             Err(e) => eprintln!("PyTorch peer not run: {e}"),
         }
     }
-    let (bf, bs, tf, ts) = (median(bf), median(bs), median(tf), median(ts));
+    let (bf, bs, tf, ts, lf) = (median(bf), median(bs), median(tf), median(ts), median(lf));
     let torch_params = torch.as_ref().and_then(|v| v["parameters"].as_u64());
     if let Some(p) = torch_params {
         assert_eq!(
@@ -144,7 +179,13 @@ fn main() {
             "step_batch6_ms": ts,
             "train_images_per_s": ips(ts),
         })),
+        "lean": {
+            "forward_batch1_ms": lf,
+            "max_relative_difference_to_burn": parity,
+        },
         "ratio_forward": ratio(bf, tf),
+        "ratio_lean_forward": ratio(lf, tf),
+        "target_ratio_lean_forward": 0.3,
         "ratio_step": ratio(bs, ts),
         "target_ratio_step": 1.5,
         "rounds": rounds,
@@ -168,7 +209,9 @@ fn main() {
          | forward, batch 1 (ms) | {} | {} | {} |\n\
          | training step, batch 6 (ms) | {} | {} | {} |\n\
          | training images/s | {} | {} | |\n\n\
-         Target: training step within 1.5x of PyTorch.\n",
+         dfinfer's lean runtime (no Burn; batch norm folded, im2col + GEMM), same weights: \
+         forward, batch 1 {} ms, {} of PyTorch's (largest difference to Burn's outputs, relative to 1 + |Burn's|, {parity:.1e}).\n\n\
+         Targets: training step within 1.5x of PyTorch; lean forward at most 0.3x PyTorch's.\n",
         f(bf),
         f(tf),
         r(ratio(bf, tf)),
@@ -177,6 +220,8 @@ fn main() {
         r(ratio(bs, ts)),
         f(ips(bs)),
         f(ips(ts)),
+        f(lf),
+        r(ratio(lf, tf)),
         n_f = forwards * rounds,
         n_s = steps * rounds,
         tv = torch

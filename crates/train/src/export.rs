@@ -61,6 +61,23 @@ pub use deepfly_core::model::Sidecar;
 
 pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
     let (cfg, net, dir, _) = open_run(run, which)?;
+    // The run's folder name and the checkpoint, not machine paths.
+    let name = |p: &Path| {
+        p.file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+    };
+    let source = format!("{}/{}", name(run), name(&dir));
+    export_net(&net, &cfg.model, cfg.target, out, &source)
+}
+
+/// Writes `net` (built from `model`) as `out` + its sidecar.
+pub fn export_net(
+    net: &Net,
+    model: &deepfly_core::model::ModelSpec,
+    target: deepfly_core::target::TargetConfig,
+    out: &Path,
+    source: &str,
+) -> Result<Sidecar> {
     let mut store = SafetensorsStore::from_bytes(None)
         .skip_enum_variants(true)
         .metadata("deepfly", "model");
@@ -78,20 +95,13 @@ pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
     let side = Sidecar {
         format: deepfly_core::model::FORMAT.into(),
         version: deepfly_core::model::VERSION,
-        model: cfg.model.clone(),
+        model: model.clone(),
         normalise: NormaliseConfig::default(),
-        target: cfg.target,
+        target,
         parameters: net.num_params(),
-        trainable_parameters: trainable_parameter_count(&net),
+        trainable_parameters: trainable_parameter_count(net),
         tensors,
-        // The run's folder name and the checkpoint, not machine paths.
-        source: {
-            let name = |p: &Path| {
-                p.file_name()
-                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
-            };
-            format!("{}/{}", name(run), name(&dir))
-        },
+        source: source.into(),
     };
     write_atomic(out, &bytes).with_context(|| format!("writing {}", out.display()))?;
     let json = deepfly_core::model::sidecar_path(out);

@@ -1,0 +1,679 @@
+//! The lean forward pass (no Burn): an exported network (deepfly-core's model contract:
+//! `NAME.safetensors` + `NAME.json`) with every tensor checked against the architecture the
+//! sidecar names, batch norm folded into the convolutions at load, convolutions as im2col +
+//! GEMM (ndarray's `general_mat_mul` on matrixmultiply, multi-threaded), with the bias, the
+//! residual sum (§4.1's shortcut) and ReLU fused around the GEMM, and buffers reused across
+//! calls.
+
+use deepfly_core::model::{Arch, BN_EPSILON, ModelSpec, Sidecar, SidecarError, read_sidecar};
+use ndarray::linalg::general_mat_mul;
+use ndarray::{ArrayView2, ArrayViewMut2};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Why a model cannot be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    #[error(transparent)]
+    Sidecar(#[from] SidecarError),
+    #[error("reading {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: not a safetensors file (truncated or corrupt?): {reason}")]
+    Format { path: PathBuf, reason: String },
+    #[error("{path}: tensor {name} is missing (the sidecar's {arch:?} network needs it)")]
+    Missing {
+        path: PathBuf,
+        name: String,
+        arch: Arch,
+    },
+    #[error("{path}: tensor {name} has shape {got:?}; the sidecar's network needs {want:?}")]
+    Shape {
+        path: PathBuf,
+        name: String,
+        got: Vec<usize>,
+        want: Vec<usize>,
+    },
+    #[error("{path}: tensor {name} is {dtype}, not F32")]
+    Dtype {
+        path: PathBuf,
+        name: String,
+        dtype: String,
+    },
+    #[error("{path}: tensor {name} has a non-finite value at index {index}")]
+    NotFinite {
+        path: PathBuf,
+        name: String,
+        index: usize,
+    },
+    #[error("{path}: the sidecar's network cannot be built: {reason}")]
+    Spec { path: PathBuf, reason: String },
+    #[error("network input has {got} values; the network takes {want} ({width}x{height})")]
+    Input {
+        got: usize,
+        want: usize,
+        width: usize,
+        height: usize,
+    },
+}
+
+/// A convolution with batch norm folded in: `y = W · im2col(x) + b`, `W` `[c_out, c_in·k·k]`.
+#[derive(Debug, Clone)]
+struct Conv {
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Conv {
+    fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        (
+            (h + 2 * self.pad - self.k) / self.stride + 1,
+            (w + 2 * self.pad - self.k) / self.stride + 1,
+        )
+    }
+
+    /// `x` `[c_in, h, w]` → `out` `[c_out, h', w']`; `residual` (`[c_out, h', w']`) is added
+    /// before the ReLU. Returns `(h', w')`.
+    #[allow(clippy::too_many_arguments)]
+    fn forward(
+        &self,
+        x: &[f32],
+        (h, w): (usize, usize),
+        out: &mut Vec<f32>,
+        cols: &mut Vec<f32>,
+        residual: Option<&[f32]>,
+        relu: bool,
+    ) -> (usize, usize) {
+        let (oh, ow) = self.out_size(h, w);
+        let n = oh * ow;
+        let kk = self.c_in * self.k * self.k;
+        let rhs: &[f32] = if self.k == 1 && self.stride == 1 && self.pad == 0 {
+            x
+        } else {
+            im2col(
+                x,
+                self.c_in,
+                (h, w),
+                self.k,
+                self.stride,
+                self.pad,
+                (oh, ow),
+                cols,
+            );
+            cols
+        };
+        out.clear();
+        out.resize(self.c_out * n, 0.0);
+        for (co, row) in out.chunks_exact_mut(n).enumerate() {
+            match residual {
+                Some(r) => {
+                    for (o, &s) in row.iter_mut().zip(&r[co * n..(co + 1) * n]) {
+                        *o = s + self.b[co];
+                    }
+                }
+                None => row.fill(self.b[co]),
+            }
+        }
+        let a = ArrayView2::from_shape((self.c_out, kk), &self.w).expect("weights sized at load");
+        let b = ArrayView2::from_shape((kk, n), &rhs[..kk * n]).expect("columns sized above");
+        let mut c = ArrayViewMut2::from_shape((self.c_out, n), &mut out[..]).expect("sized");
+        general_mat_mul(1.0, &a, &b, 1.0, &mut c);
+        if relu {
+            for v in out.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+        (oh, ow)
+    }
+}
+
+/// Columns of a convolution: `[c·k·k, oh·ow]`, row `(c·k + i)·k + j` holding input pixel
+/// `(oy·s + i − p, ox·s + j − p)` (0 outside), the order of Burn's `[c_out, c_in, k, k]`.
+#[allow(clippy::too_many_arguments)]
+fn im2col(
+    x: &[f32],
+    c_in: usize,
+    (h, w): (usize, usize),
+    k: usize,
+    s: usize,
+    p: usize,
+    (oh, ow): (usize, usize),
+    cols: &mut Vec<f32>,
+) {
+    let n = oh * ow;
+    cols.clear();
+    cols.resize(c_in * k * k * n, 0.0);
+    for c in 0..c_in {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for i in 0..k {
+            for j in 0..k {
+                let row = &mut cols[((c * k + i) * k + j) * n..][..n];
+                for oy in 0..oh {
+                    let iy = (oy * s + i) as isize - p as isize;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    let src = &plane[iy as usize * w..][..w];
+                    let dst = &mut row[oy * ow..][..ow];
+                    for (ox, d) in dst.iter_mut().enumerate() {
+                        let ix = (ox * s + j) as isize - p as isize;
+                        if ix >= 0 && ix < w as isize {
+                            *d = src[ix as usize];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Max pool, `k`x`k`, stride `s`, padding `p` (padding never wins, as -inf).
+fn max_pool(
+    x: &[f32],
+    c: usize,
+    (h, w): (usize, usize),
+    k: usize,
+    s: usize,
+    p: usize,
+    out: &mut Vec<f32>,
+) -> (usize, usize) {
+    let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+    out.clear();
+    out.resize(c * oh * ow, f32::NEG_INFINITY);
+    for ch in 0..c {
+        let plane = &x[ch * h * w..(ch + 1) * h * w];
+        let o = &mut out[ch * oh * ow..(ch + 1) * oh * ow];
+        for oy in 0..oh {
+            let y0 = (oy * s) as isize - p as isize;
+            for ox in 0..ow {
+                let x0 = (ox * s) as isize - p as isize;
+                let mut m = f32::NEG_INFINITY;
+                for iy in y0.max(0)..(y0 + k as isize).min(h as isize) {
+                    for ix in x0.max(0)..(x0 + k as isize).min(w as isize) {
+                        m = m.max(plane[iy as usize * w + ix as usize]);
+                    }
+                }
+                o[oy * ow + ox] = m;
+            }
+        }
+    }
+    (oh, ow)
+}
+
+/// Average pool, `k`x`k`, stride 1, no padding.
+fn avg_pool(
+    x: &[f32],
+    c: usize,
+    (h, w): (usize, usize),
+    k: usize,
+    out: &mut Vec<f32>,
+) -> (usize, usize) {
+    let (oh, ow) = (h - k + 1, w - k + 1);
+    out.clear();
+    out.resize(c * oh * ow, 0.0);
+    let inv = 1.0 / (k * k) as f32;
+    for ch in 0..c {
+        let plane = &x[ch * h * w..(ch + 1) * h * w];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let mut sum = 0.0;
+                for iy in oy..oy + k {
+                    sum += plane[iy * w + ox..iy * w + ox + k].iter().sum::<f32>();
+                }
+                out[(ch * oh + oy) * ow + ox] = sum * inv;
+            }
+        }
+    }
+    (oh, ow)
+}
+
+/// Adaptive average pool to `o`x`o` (cell `i` spans `floor(i·n/o) .. ceil((i+1)·n/o)`).
+fn adaptive_avg_pool(x: &[f32], c: usize, (h, w): (usize, usize), o: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.resize(c * o * o, 0.0);
+    let span = |i: usize, n: usize| (i * n / o, ((i + 1) * n).div_ceil(o));
+    for ch in 0..c {
+        let plane = &x[ch * h * w..(ch + 1) * h * w];
+        for oy in 0..o {
+            let (y0, y1) = span(oy, h);
+            for ox in 0..o {
+                let (x0, x1) = span(ox, w);
+                let mut sum = 0.0;
+                for iy in y0..y1 {
+                    sum += plane[iy * w + x0..iy * w + x1].iter().sum::<f32>();
+                }
+                out[(ch * o + oy) * o + ox] = sum / ((y1 - y0) * (x1 - x0)) as f32;
+            }
+        }
+    }
+}
+
+/// A fully connected layer: `y = x · W + b`, `W` `[in, out]` as Burn stores it.
+#[derive(Debug, Clone)]
+struct Linear {
+    inputs: usize,
+    outputs: usize,
+    w: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Linear {
+    fn forward(&self, x: &[f32], relu: bool) -> Vec<f32> {
+        let mut y = self.b.clone();
+        let a = ArrayView2::from_shape((1, self.inputs), x).expect("sized by the network");
+        let w =
+            ArrayView2::from_shape((self.inputs, self.outputs), &self.w).expect("sized at load");
+        let mut c = ArrayViewMut2::from_shape((1, self.outputs), &mut y[..]).expect("sized");
+        general_mat_mul(1.0, &a, &w, 1.0, &mut c);
+        if relu {
+            y.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+        y
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    reduce: Conv,
+    conv: Conv,
+    expand: Conv,
+    projection: Option<Conv>,
+}
+
+#[derive(Debug, Clone)]
+enum Layers {
+    ResNet {
+        stem: Conv,
+        blocks: Vec<Block>,
+        avg_pool: usize,
+        fc1: Linear,
+        fc2: Linear,
+    },
+    Vgg {
+        /// Convolutions per group (each group ends in a 2x2 max pool).
+        groups: Vec<Vec<Conv>>,
+        fc1: Linear,
+        fc2: Linear,
+        fc3: Linear,
+    },
+}
+
+/// Reused activations and columns.
+#[derive(Debug, Default)]
+struct Scratch {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+    d: Vec<f32>,
+    cols: Vec<f32>,
+}
+
+/// A loaded network, ready to run.
+#[derive(Debug)]
+pub struct Network {
+    pub sidecar: Sidecar,
+    layers: Layers,
+    scratch: Scratch,
+}
+
+/// The VGG-16 of deepfly-train (its defaults; the sidecar only names the architecture).
+const VGG_GROUPS: [usize; 5] = [2, 2, 3, 3, 3];
+const VGG_CHANNELS: [usize; 5] = [64, 128, 256, 512, 512];
+const VGG_HIDDEN: usize = 4096;
+
+/// The tensors of a safetensors file, checked as they are taken.
+struct Tensors<'a> {
+    path: &'a Path,
+    arch: Arch,
+    st: safetensors::SafeTensors<'a>,
+    /// Names seen, to report leftovers.
+    taken: HashMap<String, ()>,
+}
+
+impl<'a> Tensors<'a> {
+    fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>, NetError> {
+        let path = self.path.to_path_buf();
+        let view = self.st.tensor(name).map_err(|_| NetError::Missing {
+            path: path.clone(),
+            name: name.into(),
+            arch: self.arch,
+        })?;
+        if view.dtype() != safetensors::Dtype::F32 {
+            return Err(NetError::Dtype {
+                path,
+                name: name.into(),
+                dtype: format!("{:?}", view.dtype()),
+            });
+        }
+        if view.shape() != shape {
+            return Err(NetError::Shape {
+                path,
+                name: name.into(),
+                got: view.shape().to_vec(),
+                want: shape.to_vec(),
+            });
+        }
+        let v: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        if let Some(index) = v.iter().position(|x| !x.is_finite()) {
+            return Err(NetError::NotFinite {
+                path,
+                name: name.into(),
+                index,
+            });
+        }
+        self.taken.insert(name.into(), ());
+        Ok(v)
+    }
+
+    /// A convolution without bias followed by batch norm (`NAME.conv`, `NAME.bn`), folded.
+    fn conv_bn(
+        &mut self,
+        name: &str,
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+    ) -> Result<Conv, NetError> {
+        let mut w = self.take(&format!("{name}.conv.weight"), &[c_out, c_in, k, k])?;
+        let gamma = self.take(&format!("{name}.bn.gamma"), &[c_out])?;
+        let beta = self.take(&format!("{name}.bn.beta"), &[c_out])?;
+        let mean = self.take(&format!("{name}.bn.running_mean"), &[c_out])?;
+        let var = self.take(&format!("{name}.bn.running_var"), &[c_out])?;
+        let per = c_in * k * k;
+        let mut b = vec![0.0; c_out];
+        for co in 0..c_out {
+            // y = γ (x − μ) / √(σ² + ε) + β, folded: W' = W·s, b' = β − μ·s.
+            let s = gamma[co] / (var[co] + BN_EPSILON).sqrt();
+            w[co * per..(co + 1) * per].iter_mut().for_each(|v| *v *= s);
+            b[co] = beta[co] - mean[co] * s;
+        }
+        Ok(Conv {
+            c_in,
+            c_out,
+            k,
+            stride,
+            pad: k / 2,
+            w,
+            b,
+        })
+    }
+
+    fn linear(&mut self, name: &str, inputs: usize, outputs: usize) -> Result<Linear, NetError> {
+        Ok(Linear {
+            inputs,
+            outputs,
+            w: self.take(&format!("{name}.weight"), &[inputs, outputs])?,
+            b: self.take(&format!("{name}.bias"), &[outputs])?,
+        })
+    }
+}
+
+/// Spatial size after the ResNet's stem, max pool and stages, and the pooled size; `None`
+/// when the input is too small.
+fn resnet_pooled(spec: &ModelSpec) -> Option<(usize, usize)> {
+    let conv =
+        |n: usize, k: usize, s: usize, p: usize| (n + 2 * p).checked_sub(k).map(|v| v / s + 1);
+    let (mut h, mut w) = (spec.height, spec.width);
+    for (k, s, p) in [(7, 2, 3), (3, 2, 1)] {
+        (h, w) = (conv(h, k, s, p)?, conv(w, k, s, p)?);
+    }
+    for _ in 1..spec.layout.len() {
+        (h, w) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+    }
+    Some((
+        h.checked_sub(spec.avg_pool)? + 1,
+        w.checked_sub(spec.avg_pool)? + 1,
+    ))
+}
+
+impl Network {
+    /// Loads `weights` and the sidecar beside it; every tensor the sidecar's architecture
+    /// needs must be present, F32, of its shape and finite.
+    pub fn load(weights: &Path) -> Result<Self, NetError> {
+        let sidecar = read_sidecar(weights)?;
+        let bytes = std::fs::read(weights).map_err(|source| NetError::Io {
+            path: weights.to_path_buf(),
+            source,
+        })?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| NetError::Format {
+            path: weights.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let spec = &sidecar.model;
+        let bad = |reason: String| NetError::Spec {
+            path: weights.to_path_buf(),
+            reason,
+        };
+        let mut t = Tensors {
+            path: weights,
+            arch: spec.arch,
+            st,
+            taken: HashMap::new(),
+        };
+        let outputs = spec.outputs();
+        let layers = match spec.arch {
+            Arch::Resnet51 => {
+                let n = spec.layout.len();
+                if n == 0 || spec.widths.len() != n || spec.channels.len() != n {
+                    return Err(bad(
+                        "layout, widths and channels need one entry per stage".into()
+                    ));
+                }
+                let (ph, pw) = resnet_pooled(spec).ok_or_else(|| {
+                    bad(format!("input {}x{} is too small", spec.width, spec.height))
+                })?;
+                let stem = t.conv_bn("stem", 1, spec.stem, 7, 2)?;
+                let mut blocks = Vec::new();
+                let mut c = spec.stem;
+                for stage in 0..n {
+                    for b in 0..spec.layout[stage] {
+                        let stride = if stage > 0 && b == 0 { 2 } else { 1 };
+                        let (width, out) = (spec.widths[stage], spec.channels[stage]);
+                        let i = blocks.len();
+                        let name = |part: &str| format!("blocks.{i}.{part}");
+                        blocks.push(Block {
+                            reduce: t.conv_bn(&name("reduce"), c, width, 1, stride)?,
+                            conv: t.conv_bn(&name("conv"), width, width, 3, 1)?,
+                            expand: t.conv_bn(&name("expand"), width, out, 1, 1)?,
+                            projection: if c != out || stride != 1 {
+                                Some(t.conv_bn(&name("projection"), c, out, 1, stride)?)
+                            } else {
+                                None
+                            },
+                        });
+                        c = out;
+                    }
+                }
+                let fc_in = c * ph * pw;
+                Layers::ResNet {
+                    stem,
+                    blocks,
+                    avg_pool: spec.avg_pool,
+                    fc1: t.linear("fc1", fc_in, spec.hidden)?,
+                    fc2: t.linear("fc2", spec.hidden, outputs)?,
+                }
+            }
+            Arch::Vgg16 => {
+                let mut groups = Vec::new();
+                let (mut c, mut i) = (1, 0);
+                for (&n, &ch) in VGG_GROUPS.iter().zip(&VGG_CHANNELS) {
+                    let mut g = Vec::new();
+                    for _ in 0..n {
+                        g.push(Conv {
+                            c_in: c,
+                            c_out: ch,
+                            k: 3,
+                            stride: 1,
+                            pad: 1,
+                            w: t.take(&format!("convs.{i}.weight"), &[ch, c, 3, 3])?,
+                            b: t.take(&format!("convs.{i}.bias"), &[ch])?,
+                        });
+                        c = ch;
+                        i += 1;
+                    }
+                    groups.push(g);
+                }
+                Layers::Vgg {
+                    groups,
+                    fc1: t.linear("fc1", c * 49, VGG_HIDDEN)?,
+                    fc2: t.linear("fc2", VGG_HIDDEN, VGG_HIDDEN)?,
+                    fc3: t.linear("fc3", VGG_HIDDEN, outputs)?,
+                }
+            }
+        };
+        Ok(Network {
+            sidecar,
+            layers,
+            scratch: Scratch::default(),
+        })
+    }
+
+    /// Input values the network takes: `width · height` (one grey channel).
+    pub fn input_len(&self) -> usize {
+        self.sidecar.model.width * self.sidecar.model.height
+    }
+
+    /// `input` `[height, width]` (see [`deepfly_core::model::network_input`]) → the outputs
+    /// (12 box numbers, or 4 count logits).
+    pub fn forward(&mut self, input: &[f32]) -> Result<Vec<f32>, NetError> {
+        let spec = &self.sidecar.model;
+        if input.len() != self.input_len() {
+            return Err(NetError::Input {
+                got: input.len(),
+                want: self.input_len(),
+                width: spec.width,
+                height: spec.height,
+            });
+        }
+        let hw = (spec.height, spec.width);
+        let Scratch { a, b, c, d, cols } = &mut self.scratch;
+        Ok(match &self.layers {
+            Layers::ResNet {
+                stem,
+                blocks,
+                avg_pool: k,
+                fc1,
+                fc2,
+            } => {
+                let s = stem.forward(input, hw, b, cols, None, true);
+                let mut s = max_pool(b, stem.c_out, s, 3, 2, 1, a);
+                let mut ch = stem.c_out;
+                // `a` holds the block input; `b`, `c` the insides; `d` the shortcut.
+                for blk in blocks {
+                    let r = blk.reduce.forward(a, s, b, cols, None, true);
+                    let r2 = blk.conv.forward(b, r, c, cols, None, true);
+                    let shortcut: &[f32] = match &blk.projection {
+                        Some(p) => {
+                            p.forward(a, s, d, cols, None, false);
+                            d
+                        }
+                        None => a,
+                    };
+                    s = blk.expand.forward(c, r2, b, cols, Some(shortcut), true);
+                    std::mem::swap(a, b);
+                    ch = blk.expand.c_out;
+                }
+                let s = avg_pool(a, ch, s, *k, b);
+                let h = fc1.forward(&b[..ch * s.0 * s.1], true);
+                fc2.forward(&h, false)
+            }
+            Layers::Vgg {
+                groups,
+                fc1,
+                fc2,
+                fc3,
+            } => {
+                a.clear();
+                a.extend_from_slice(input);
+                let (mut s, mut ch) = (hw, 1);
+                for g in groups {
+                    for conv in g {
+                        s = conv.forward(a, s, b, cols, None, true);
+                        std::mem::swap(a, b);
+                        ch = conv.c_out;
+                    }
+                    s = max_pool(a, ch, s, 2, 2, 0, b);
+                    std::mem::swap(a, b);
+                }
+                adaptive_avg_pool(a, ch, s, 7, b);
+                let h = fc1.forward(b, true);
+                let h = fc2.forward(&h, true);
+                fc3.forward(&h, false)
+            }
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 3x3 convolution by hand: one input channel 3x3 of 1..9, a kernel of ones, padding 1,
+    /// bias 0.5: the centre sums all nine (45), a corner its four neighbours (1+2+4+5 = 12).
+    #[test]
+    fn convolution_by_hand() {
+        let conv = Conv {
+            c_in: 1,
+            c_out: 1,
+            k: 3,
+            stride: 1,
+            pad: 1,
+            w: vec![1.0; 9],
+            b: vec![0.5],
+        };
+        let x: Vec<f32> = (1..=9).map(|v| v as f32).collect();
+        let (mut out, mut cols) = (vec![], vec![]);
+        let s = conv.forward(&x, (3, 3), &mut out, &mut cols, None, false);
+        assert_eq!(s, (3, 3));
+        assert_eq!(out, [12.5, 21.5, 16.5, 27.5, 45.5, 33.5, 24.5, 39.5, 28.5]);
+        // Stride 2: the four corners' windows.
+        let conv2 = Conv {
+            stride: 2,
+            ..conv.clone()
+        };
+        let s = conv2.forward(&x, (3, 3), &mut out, &mut cols, None, false);
+        assert_eq!(s, (2, 2));
+        assert_eq!(out, [12.5, 16.5, 24.5, 28.5]);
+        // Residual and ReLU: −100 + residual 60 → clamped at 0 where negative.
+        let neg = Conv {
+            w: vec![-1.0; 9],
+            b: vec![0.0],
+            ..conv
+        };
+        let res = vec![30.0; 9];
+        neg.forward(&x, (3, 3), &mut out, &mut cols, Some(&res), true);
+        assert_eq!(out[0], 18.0);
+        assert_eq!(out[4], 0.0);
+    }
+
+    /// Pools by hand on a 4x4 ramp 0..16.
+    #[test]
+    fn pools_by_hand() {
+        let x: Vec<f32> = (0..16).map(|v| v as f32).collect();
+        let mut out = vec![];
+        // 3x3 / 2, padding 1: windows clipped at the border; maxima 5, 7, 13, 15.
+        assert_eq!(max_pool(&x, 1, (4, 4), 3, 2, 1, &mut out), (2, 2));
+        assert_eq!(out, [5.0, 7.0, 13.0, 15.0]);
+        // 2x2 average, stride 1: (0+1+4+5)/4 = 2.5 …
+        assert_eq!(avg_pool(&x, 1, (4, 4), 2, &mut out), (3, 3));
+        assert_eq!(out[0], 2.5);
+        assert_eq!(out[8], 12.5);
+        // Adaptive to 7x7 from 4x4: cell 0 spans rows 0..1, cell 1 rows 0..2 …
+        adaptive_avg_pool(&x, 1, (4, 4), 7, &mut out);
+        assert_eq!(out.len(), 49);
+        assert_eq!(out[0], 0.0);
+        assert_eq!(out[1], 0.5);
+        assert_eq!(out[48], 15.0);
+    }
+}
