@@ -7,7 +7,8 @@
 
 use deepfly_core::model::{Arch, BN_EPSILON, ModelSpec, Sidecar, SidecarError, read_sidecar};
 use ndarray::linalg::general_mat_mul;
-use ndarray::{ArrayView2, ArrayViewMut2};
+use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
+use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -81,61 +82,101 @@ impl Conv {
 
     /// `x` `[c_in, h, w]` → `out` `[c_out, h', w']`; `residual` (`[c_out, h', w']`) is added
     /// before the ReLU. Returns `(h', w')`.
-    #[allow(clippy::too_many_arguments)]
+    ///
+    /// The output is cut into bands of rows, run in parallel: each band's columns are built
+    /// in a per-thread buffer small enough to stay in cache (none for 1x1 stride-1
+    /// convolutions, whose columns are the input itself) and multiplied into the band's
+    /// columns of `out`, prefilled with bias (+ residual) so the GEMM adds onto them.
     fn forward(
         &self,
         x: &[f32],
         (h, w): (usize, usize),
         out: &mut Vec<f32>,
-        cols: &mut Vec<f32>,
         residual: Option<&[f32]>,
         relu: bool,
     ) -> (usize, usize) {
         let (oh, ow) = self.out_size(h, w);
         let n = oh * ow;
         let kk = self.c_in * self.k * self.k;
-        let rhs: &[f32] = if self.k == 1 && self.stride == 1 && self.pad == 0 {
-            x
-        } else {
-            im2col(
-                x,
-                self.c_in,
-                (h, w),
-                self.k,
-                self.stride,
-                self.pad,
-                (oh, ow),
-                cols,
-            );
-            cols
-        };
+        let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         out.clear();
         out.resize(self.c_out * n, 0.0);
-        for (co, row) in out.chunks_exact_mut(n).enumerate() {
-            match residual {
-                Some(r) => {
-                    for (o, &s) in row.iter_mut().zip(&r[co * n..(co + 1) * n]) {
-                        *o = s + self.b[co];
-                    }
-                }
-                None => row.fill(self.b[co]),
-            }
-        }
+        // ~16 K column values per band keeps a band's columns in L2; at least one row.
+        let rows = (16_384 / (kk * ow).max(1)).clamp(1, oh);
+        let bands: Vec<(usize, usize)> = (0..oh)
+            .step_by(rows)
+            .map(|y| (y, (y + rows).min(oh)))
+            .collect();
+        let out_ptr = SendPtr(out.as_mut_ptr());
         let a = ArrayView2::from_shape((self.c_out, kk), &self.w).expect("weights sized at load");
-        let b = ArrayView2::from_shape((kk, n), &rhs[..kk * n]).expect("columns sized above");
-        let mut c = ArrayViewMut2::from_shape((self.c_out, n), &mut out[..]).expect("sized");
-        general_mat_mul(1.0, &a, &b, 1.0, &mut c);
-        if relu {
-            for v in out.iter_mut() {
-                *v = v.max(0.0);
+        bands.par_iter().for_each(|&(y0, y1)| {
+            let (n0, len) = (y0 * ow, (y1 - y0) * ow);
+            // SAFETY: bands are disjoint ranges of output rows, so the columns
+            // n0..n0 + len of every channel row are written by this band alone; `out` holds
+            // c_out · n values and outlives the parallel loop.
+            let mut c = unsafe {
+                ArrayViewMut2::from_shape_ptr(
+                    (self.c_out, len).strides((n, 1)),
+                    out_ptr.get().add(n0),
+                )
+            };
+            for (co, mut row) in c.rows_mut().into_iter().enumerate() {
+                match residual {
+                    Some(r) => row
+                        .iter_mut()
+                        .zip(&r[co * n + n0..co * n + n0 + len])
+                        .for_each(|(o, &s)| *o = s + self.b[co]),
+                    None => row.fill(self.b[co]),
+                }
             }
-        }
+            COLS.with_borrow_mut(|cols| {
+                let b = if direct {
+                    ArrayView2::from_shape((kk, len).strides((n, 1)), &x[n0..])
+                        .expect("the input holds c_in · h · w values")
+                } else {
+                    im2col(
+                        x,
+                        self.c_in,
+                        (h, w),
+                        self.k,
+                        self.stride,
+                        self.pad,
+                        (y0, y1),
+                        ow,
+                        cols,
+                    );
+                    ArrayView2::from_shape((kk, len), &cols[..kk * len]).expect("columns sized")
+                };
+                general_mat_mul(1.0, &a, &b, 1.0, &mut c);
+            });
+            if relu {
+                c.mapv_inplace(|v| v.max(0.0));
+            }
+        });
         (oh, ow)
     }
 }
 
-/// Columns of a convolution: `[c·k·k, oh·ow]`, row `(c·k + i)·k + j` holding input pixel
-/// `(oy·s + i − p, ox·s + j − p)` (0 outside), the order of Burn's `[c_out, c_in, k, k]`.
+thread_local! {
+    /// Each thread's column buffer, kept across calls.
+    static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A pointer that may cross threads; [`Conv::forward`] says why its use is sound.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: only used for disjoint writes, see Conv::forward.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// Columns of a convolution for output rows `y0..y1`: `[c·k·k, (y1 − y0)·ow]`, row
+/// `(c·k + i)·k + j` holding input pixel `(oy·s + i − p, ox·s + j − p)` (0 outside), the order
+/// of Burn's `[c_out, c_in, k, k]` weights.
 #[allow(clippy::too_many_arguments)]
 fn im2col(
     x: &[f32],
@@ -144,10 +185,11 @@ fn im2col(
     k: usize,
     s: usize,
     p: usize,
-    (oh, ow): (usize, usize),
+    (y0, y1): (usize, usize),
+    ow: usize,
     cols: &mut Vec<f32>,
 ) {
-    let n = oh * ow;
+    let n = (y1 - y0) * ow;
     cols.clear();
     cols.resize(c_in * k * k * n, 0.0);
     for c in 0..c_in {
@@ -155,17 +197,26 @@ fn im2col(
         for i in 0..k {
             for j in 0..k {
                 let row = &mut cols[((c * k + i) * k + j) * n..][..n];
-                for oy in 0..oh {
+                for oy in y0..y1 {
                     let iy = (oy * s + i) as isize - p as isize;
                     if iy < 0 || iy >= h as isize {
                         continue;
                     }
                     let src = &plane[iy as usize * w..][..w];
-                    let dst = &mut row[oy * ow..][..ow];
-                    for (ox, d) in dst.iter_mut().enumerate() {
-                        let ix = (ox * s + j) as isize - p as isize;
-                        if ix >= 0 && ix < w as isize {
-                            *d = src[ix as usize];
+                    let dst = &mut row[(oy - y0) * ow..][..ow];
+                    if s == 1 {
+                        // Contiguous: the valid run of the row, shifted by j − p.
+                        let lo = p.saturating_sub(j);
+                        let hi = ow.min((w + p).saturating_sub(j));
+                        if lo < hi {
+                            dst[lo..hi].copy_from_slice(&src[lo + j - p..hi + j - p]);
+                        }
+                    } else {
+                        for (ox, d) in dst.iter_mut().enumerate() {
+                            let ix = (ox * s + j) as isize - p as isize;
+                            if ix >= 0 && ix < w as isize {
+                                *d = src[ix as usize];
+                            }
                         }
                     }
                 }
@@ -174,7 +225,9 @@ fn im2col(
     }
 }
 
-/// Max pool, `k`x`k`, stride `s`, padding `p` (padding never wins, as -inf).
+/// Max pool, `k`x`k`, stride `s`, padding `p` (padding never wins, as -inf): separably,
+/// along rows then columns, one channel per task.
+#[allow(clippy::too_many_arguments)]
 fn max_pool(
     x: &[f32],
     c: usize,
@@ -186,24 +239,31 @@ fn max_pool(
 ) -> (usize, usize) {
     let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
     out.clear();
-    out.resize(c * oh * ow, f32::NEG_INFINITY);
-    for ch in 0..c {
-        let plane = &x[ch * h * w..(ch + 1) * h * w];
-        let o = &mut out[ch * oh * ow..(ch + 1) * oh * ow];
-        for oy in 0..oh {
-            let y0 = (oy * s) as isize - p as isize;
-            for ox in 0..ow {
-                let x0 = (ox * s) as isize - p as isize;
-                let mut m = f32::NEG_INFINITY;
-                for iy in y0.max(0)..(y0 + k as isize).min(h as isize) {
-                    for ix in x0.max(0)..(x0 + k as isize).min(w as isize) {
-                        m = m.max(plane[iy as usize * w + ix as usize]);
+    out.resize(c * oh * ow, 0.0);
+    // The input range a window at output position o covers, clipped.
+    let span = |o: usize, n: usize| ((o * s).saturating_sub(p), (o * s + k - p).min(n));
+    out.par_chunks_mut(oh * ow)
+        .zip(x.par_chunks(h * w))
+        .for_each(|(o, plane)| {
+            let mut rows = vec![0f32; h * ow];
+            for y in 0..h {
+                let src = &plane[y * w..(y + 1) * w];
+                for ox in 0..ow {
+                    let (a, b) = span(ox, w);
+                    rows[y * ow + ox] = src[a..b].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                }
+            }
+            for oy in 0..oh {
+                let (a, b) = span(oy, h);
+                let dst = &mut o[oy * ow..(oy + 1) * ow];
+                dst.copy_from_slice(&rows[a * ow..(a + 1) * ow]);
+                for y in a + 1..b {
+                    for (d, &v) in dst.iter_mut().zip(&rows[y * ow..(y + 1) * ow]) {
+                        *d = d.max(v);
                     }
                 }
-                o[oy * ow + ox] = m;
             }
-        }
-    }
+        });
     (oh, ow)
 }
 
@@ -312,7 +372,6 @@ struct Scratch {
     b: Vec<f32>,
     c: Vec<f32>,
     d: Vec<f32>,
-    cols: Vec<f32>,
 }
 
 /// A loaded network, ready to run.
@@ -557,7 +616,7 @@ impl Network {
             });
         }
         let hw = (spec.height, spec.width);
-        let Scratch { a, b, c, d, cols } = &mut self.scratch;
+        let Scratch { a, b, c, d } = &mut self.scratch;
         Ok(match &self.layers {
             Layers::ResNet {
                 stem,
@@ -566,21 +625,21 @@ impl Network {
                 fc1,
                 fc2,
             } => {
-                let s = stem.forward(input, hw, b, cols, None, true);
+                let s = stem.forward(input, hw, b, None, true);
                 let mut s = max_pool(b, stem.c_out, s, 3, 2, 1, a);
                 let mut ch = stem.c_out;
                 // `a` holds the block input; `b`, `c` the insides; `d` the shortcut.
                 for blk in blocks {
-                    let r = blk.reduce.forward(a, s, b, cols, None, true);
-                    let r2 = blk.conv.forward(b, r, c, cols, None, true);
+                    let r = blk.reduce.forward(a, s, b, None, true);
+                    let r2 = blk.conv.forward(b, r, c, None, true);
                     let shortcut: &[f32] = match &blk.projection {
                         Some(p) => {
-                            p.forward(a, s, d, cols, None, false);
+                            p.forward(a, s, d, None, false);
                             d
                         }
                         None => a,
                     };
-                    s = blk.expand.forward(c, r2, b, cols, Some(shortcut), true);
+                    s = blk.expand.forward(c, r2, b, Some(shortcut), true);
                     std::mem::swap(a, b);
                     ch = blk.expand.c_out;
                 }
@@ -599,7 +658,7 @@ impl Network {
                 let (mut s, mut ch) = (hw, 1);
                 for g in groups {
                     for conv in g {
-                        s = conv.forward(a, s, b, cols, None, true);
+                        s = conv.forward(a, s, b, None, true);
                         std::mem::swap(a, b);
                         ch = conv.c_out;
                     }
@@ -633,8 +692,8 @@ mod tests {
             b: vec![0.5],
         };
         let x: Vec<f32> = (1..=9).map(|v| v as f32).collect();
-        let (mut out, mut cols) = (vec![], vec![]);
-        let s = conv.forward(&x, (3, 3), &mut out, &mut cols, None, false);
+        let mut out = vec![];
+        let s = conv.forward(&x, (3, 3), &mut out, None, false);
         assert_eq!(s, (3, 3));
         assert_eq!(out, [12.5, 21.5, 16.5, 27.5, 45.5, 33.5, 24.5, 39.5, 28.5]);
         // Stride 2: the four corners' windows.
@@ -642,7 +701,7 @@ mod tests {
             stride: 2,
             ..conv.clone()
         };
-        let s = conv2.forward(&x, (3, 3), &mut out, &mut cols, None, false);
+        let s = conv2.forward(&x, (3, 3), &mut out, None, false);
         assert_eq!(s, (2, 2));
         assert_eq!(out, [12.5, 16.5, 24.5, 28.5]);
         // Residual and ReLU: −100 + residual 60 → clamped at 0 where negative.
@@ -652,7 +711,7 @@ mod tests {
             ..conv
         };
         let res = vec![30.0; 9];
-        neg.forward(&x, (3, 3), &mut out, &mut cols, Some(&res), true);
+        neg.forward(&x, (3, 3), &mut out, Some(&res), true);
         assert_eq!(out[0], 18.0);
         assert_eq!(out[4], 0.0);
     }
