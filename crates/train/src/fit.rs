@@ -250,8 +250,8 @@ pub fn fit(a: &FitArgs) -> Result<FitReport> {
 /// devices the batch is split between them, each runs a copy of the model in its own thread
 /// (as burn-train's multi-device step does), and the gradients are summed on the main one:
 /// each part's loss is scaled by its share of the batch, so the sum is the whole batch's loss
-/// and gradient. Batch norm sees each part's statistics, and the running statistics kept are
-/// the main device's part's (as PyTorch's DistributedDataParallel without SyncBatchNorm).
+/// and gradient. Batch norm normalises each part with that part's statistics (as PyTorch's
+/// DistributedDataParallel without SyncBatchNorm).
 fn gradients(
     model: &Net,
     batch: &Batch,
