@@ -51,6 +51,25 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// One network step on a disparity map (the 0–255 map `disparity` writes): the boxes
+    /// (left to right, §4.2), the order check (§6.1), the waypoint — the centre of the
+    /// biggest box (§3.2) — and its bearing, with timings.
+    Predict {
+        /// Disparity map (8-bit grey PNG; colour is converted to grey).
+        map: PathBuf,
+        /// Exported model (`dftrain export`), its .json sidecar beside it.
+        #[arg(long, default_value = "models/demo.safetensors")]
+        model: PathBuf,
+        /// Camera calibration for the bearing (ROS camera_info YAML); default: the Bebop 1's.
+        #[arg(long)]
+        intrinsics: Option<PathBuf>,
+        /// Write the map with the boxes and the waypoint here (PNG).
+        #[arg(long)]
+        overlay: Option<PathBuf>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run() -> Result<ExitCode> {
@@ -77,7 +96,140 @@ pub fn run() -> Result<ExitCode> {
             )?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Predict {
+            map,
+            model,
+            intrinsics,
+            overlay,
+            json,
+        } => {
+            predict(
+                &map,
+                &model,
+                intrinsics.as_deref(),
+                overlay.as_deref(),
+                json,
+            )?;
+            Ok(ExitCode::SUCCESS)
+        }
     }
+}
+
+fn predict(
+    map_path: &Path,
+    model: &Path,
+    intrinsics: Option<&Path>,
+    overlay: Option<&Path>,
+    json: bool,
+) -> Result<()> {
+    use deepfly_core::model::{Head, network_input};
+    use deepfly_core::target::decode;
+    use deepfly_core::waypoint::{Waypoint, choose_waypoint};
+    use std::time::Instant;
+    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+    let t = Instant::now();
+    let mut net =
+        net::Network::load(model).with_context(|| format!("loading {}", model.display()))?;
+    let load_ms = ms(t);
+    let map = load_grey(map_path)?;
+    let frame = deepfly_core::FrameSize::new(map.width(), map.height());
+    let t = Instant::now();
+    let input = network_input(&map, &net.sidecar.model);
+    let input_ms = ms(t);
+    let t = Instant::now();
+    let out = net.forward(&input)?;
+    let forward_ms = ms(t);
+    if net.sidecar.model.head == Head::Count {
+        let count = out
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .map_or(0, |(i, _)| i);
+        if json {
+            println!(
+                "{}",
+                serde_json::json!({"map": map_path, "count": count, "logits": out,
+                    "timings_ms": {"load": load_ms, "input": input_ms, "forward": forward_ms}})
+            );
+        } else {
+            println!(
+                "{}: {count} navigable regions ({forward_ms:.1} ms)",
+                map_path.display()
+            );
+        }
+        return Ok(());
+    }
+    let t = Instant::now();
+    let decoded = decode(&out, frame, &net.sidecar.target)
+        .with_context(|| format!("decoding the network's output for {}", map_path.display()))?;
+    let order = decoded.check_order();
+    let boxes = decoded.boxes();
+    let waypoint = choose_waypoint(&boxes, frame);
+    let decode_ms = ms(t);
+    let k = match intrinsics {
+        Some(p) => Intrinsics::load_camera_info(p)?,
+        None => Intrinsics::BEBOP1,
+    }
+    .scaled_to(frame);
+    if let Some(o) = overlay {
+        let img = deepfly_core::draw::overlay(&map, &boxes, frame, 1.0);
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+        write_atomic(o, &png).with_context(|| format!("writing {}", o.display()))?;
+    }
+    let wp = match waypoint {
+        Waypoint::NoNavigableSpace => serde_json::Value::Null,
+        Waypoint::Target { slot, pixel, .. } => {
+            let b = k.bearing(pixel);
+            serde_json::json!({
+                "slot": slot,
+                "pixel": [pixel.0, pixel.1],
+                "yaw_deg": b.yaw_rad.to_degrees(),
+                "pitch_deg": b.pitch_rad.to_degrees(),
+            })
+        }
+    };
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "map": map_path,
+                "size": [frame.width, frame.height],
+                "model": model,
+                "boxes": boxes.iter().map(|b| [b.x0, b.y0, b.x1, b.y1]).collect::<Vec<_>>(),
+                "order_ok": order.is_ok(),
+                "order_failure": order.err().map(|e| e.to_string()),
+                "waypoint": wp,
+                "timings_ms": {"load": load_ms, "input": input_ms, "forward": forward_ms, "decode": decode_ms},
+            })
+        );
+    } else {
+        println!("{}: {} boxes", map_path.display(), boxes.len());
+        for (i, b) in boxes.iter().enumerate() {
+            println!(
+                "  slot {i}: x {:.0}–{:.0}, y {:.0}–{:.0}",
+                b.x0, b.x1, b.y0, b.y1
+            );
+        }
+        if let Err(e) = order {
+            println!("  network failure (§6.1): {e}; a vehicle would hover");
+        }
+        match waypoint {
+            Waypoint::NoNavigableSpace => println!("  no navigable space: hover"),
+            Waypoint::Target { slot, pixel, .. } => {
+                let b = k.bearing(pixel);
+                println!(
+                    "  waypoint: slot {slot} centre ({:.1}, {:.1}), yaw {:+.1}°, pitch {:+.1}°",
+                    pixel.0,
+                    pixel.1,
+                    b.yaw_rad.to_degrees(),
+                    b.pitch_rad.to_degrees()
+                );
+            }
+        }
+        println!("  network {forward_ms:.1} ms (model load {load_ms:.1} ms)");
+    }
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]

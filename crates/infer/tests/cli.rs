@@ -129,3 +129,77 @@ fn bad_inputs_are_named() {
     fails_with(&o, "rectification failed: the camera did not move");
     assert!(!out.exists(), "no map written on failure");
 }
+
+/// `dfinfer predict` with the shipped model on a sample map: the waypoint is the centre of the
+/// biggest box it reports (§3.2, recomputed here from the printed boxes), its yaw has the sign
+/// of its side of the Bebop's optical centre (cx 322.45), and the overlay has the map's size.
+#[test]
+fn predict_a_sample_map() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let map = root.join("datasets/sample/maps/000007.png");
+    let model = root.join("models/demo.safetensors");
+    let dir = tempfile::tempdir().unwrap();
+    let ov = dir.path().join("ov.png");
+    let o = dfinfer(&[
+        "predict",
+        map.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--overlay",
+        ov.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let boxes: Vec<[f64; 4]> = serde_json::from_value(j["boxes"].clone()).unwrap();
+    assert!(!boxes.is_empty() && boxes.len() <= 3);
+    for b in &boxes {
+        assert!(0.0 <= b[0] && b[0] < b[2] && b[2] <= 640.0, "{b:?}");
+        assert!(0.0 <= b[1] && b[1] < b[3] && b[3] <= 368.0, "{b:?}");
+    }
+    let area = |b: &[f64; 4]| (b[2] - b[0]) * (b[3] - b[1]);
+    let big = boxes
+        .iter()
+        .max_by(|a, b| area(a).total_cmp(&area(b)))
+        .unwrap();
+    let px: [f64; 2] = serde_json::from_value(j["waypoint"]["pixel"].clone()).unwrap();
+    assert!(
+        (px[0] - 0.5 * (big[0] + big[2])).abs() < 1e-3,
+        "{px:?} {big:?}"
+    );
+    assert!(
+        (px[1] - 0.5 * (big[1] + big[3])).abs() < 1e-3,
+        "{px:?} {big:?}"
+    );
+    let yaw = j["waypoint"]["yaw_deg"].as_f64().unwrap();
+    assert_eq!(
+        yaw < 0.0,
+        px[0] - 0.5 < 322.453185,
+        "yaw {yaw} at x {}",
+        px[0]
+    );
+    assert_eq!(
+        j["order_ok"].as_bool().unwrap(),
+        j["order_failure"].is_null()
+    );
+    assert!(j["timings_ms"]["forward"].as_f64().unwrap() > 0.0);
+    assert_eq!(image::image_dimensions(&ov).unwrap(), (640, 368));
+
+    // Bad input: a missing model, a map that is not an image.
+    let o = dfinfer(&[
+        "predict",
+        map.to_str().unwrap(),
+        "--model",
+        "nowhere.safetensors",
+    ]);
+    fails_with(&o, "nowhere.json");
+    let junk = dir.path().join("junk.png");
+    std::fs::write(&junk, b"not a png").unwrap();
+    let o = dfinfer(&[
+        "predict",
+        junk.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+    ]);
+    fails_with(&o, "junk.png");
+}
