@@ -1,5 +1,6 @@
 # deepfly: two commands set everything up on a fresh machine.
-#   make demo   the main job on the bundled default (for now: check, summarise and preview datasets/sample)
+#   make demo   the main job on the bundled default (for now: check, summarise and preview datasets/sample,
+#               and one network step of the shipped model on a sample map)
 #   make test   exactly what CI runs: format check, clippy -D warnings, every test
 #   make bench  benchmarks, writing target/bench/*.json and *.md
 
@@ -15,7 +16,9 @@ demo:
 	./target/debug/dftrain data check datasets/sample
 	./target/debug/dftrain data stats datasets/sample
 	./target/debug/dftrain data preview datasets/sample -o $(DEMO_OUT)/sample-sheet.png
-	@echo "demo: open $(DEMO_OUT)/sample-sheet.png"
+	$(CARGO) build -p deepfly-infer --bin dfinfer
+	./target/debug/dfinfer predict datasets/sample/maps/000007.png --model models/demo.safetensors --overlay $(DEMO_OUT)/predict-000007.png
+	@echo "demo: open $(DEMO_OUT)/sample-sheet.png and $(DEMO_OUT)/predict-000007.png"
 
 test: fmt clippy unit
 
