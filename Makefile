@@ -17,8 +17,8 @@ demo:
 	./target/debug/dftrain data stats datasets/sample
 	./target/debug/dftrain data preview datasets/sample -o $(DEMO_OUT)/sample-sheet.png
 	$(CARGO) build -p deepfly-infer --bin dfinfer
-	./target/debug/dfinfer predict datasets/sample/maps/000007.png --model models/demo.safetensors --overlay $(DEMO_OUT)/predict-000007.png
-	@echo "demo: open $(DEMO_OUT)/sample-sheet.png and $(DEMO_OUT)/predict-000007.png"
+	./target/debug/dfinfer predict datasets/sample/maps/000014.png --model models/demo.safetensors --overlay $(DEMO_OUT)/predict-000014.png
+	@echo "demo: open $(DEMO_OUT)/sample-sheet.png and $(DEMO_OUT)/predict-000014.png"
 
 test: fmt clippy unit
 
