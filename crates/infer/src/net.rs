@@ -9,7 +9,7 @@ use deepfly_core::model::{Arch, BN_EPSILON, ModelSpec, Sidecar, SidecarError, re
 use ndarray::linalg::general_mat_mul;
 use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
 use rayon::prelude::*;
-use std::collections::HashMap;
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
 /// Why a model cannot be loaded or run.
@@ -48,6 +48,14 @@ pub enum NetError {
         path: PathBuf,
         name: String,
         index: usize,
+    },
+    #[error(
+        "{path}: tensors the sidecar's {arch:?} network has no place for: {names:?} (weights of another network?)"
+    )]
+    Unexpected {
+        path: PathBuf,
+        arch: Arch,
+        names: Vec<String>,
     },
     #[error("{path}: the sidecar's network cannot be built: {reason}")]
     Spec { path: PathBuf, reason: String },
@@ -392,8 +400,8 @@ struct Tensors<'a> {
     path: &'a Path,
     arch: Arch,
     st: safetensors::SafeTensors<'a>,
-    /// Names seen, to report leftovers.
-    taken: HashMap<String, ()>,
+    /// Names taken, to report tensors left over.
+    taken: HashSet<String>,
 }
 
 impl<'a> Tensors<'a> {
@@ -431,7 +439,7 @@ impl<'a> Tensors<'a> {
                 index,
             });
         }
-        self.taken.insert(name.into(), ());
+        self.taken.insert(name.into());
         Ok(v)
     }
 
@@ -518,7 +526,7 @@ impl Network {
             path: weights,
             arch: spec.arch,
             st,
-            taken: HashMap::new(),
+            taken: HashSet::new(),
         };
         let outputs = spec.outputs();
         let layers = match spec.arch {
@@ -527,6 +535,15 @@ impl Network {
                 if n == 0 || spec.widths.len() != n || spec.channels.len() != n {
                     return Err(bad(
                         "layout, widths and channels need one entry per stage".into()
+                    ));
+                }
+                let sizes = [&spec.layout, &spec.widths, &spec.channels];
+                if sizes.iter().any(|v| v.contains(&0))
+                    || [spec.stem, spec.hidden, spec.avg_pool].contains(&0)
+                {
+                    return Err(bad(
+                        "every stage needs a block and channels; stem, hidden and avg_pool >= 1"
+                            .into(),
                     ));
                 }
                 let (ph, pw) = resnet_pooled(spec).ok_or_else(|| {
@@ -591,6 +608,21 @@ impl Network {
                 }
             }
         };
+        let mut left: Vec<String> =
+            t.st.names()
+                .into_iter()
+                .filter(|n| !t.taken.contains(*n))
+                .map(str::to_string)
+                .collect();
+        if !left.is_empty() {
+            left.sort();
+            left.truncate(5);
+            return Err(NetError::Unexpected {
+                path: weights.to_path_buf(),
+                arch: spec.arch,
+                names: left,
+            });
+        }
         Ok(Network {
             sidecar,
             layers,

@@ -83,6 +83,32 @@ fn bad_model_files_are_clear_errors() {
         "{e}"
     );
 
+    // A tensor the sidecar's network has no place for (weights of a deeper network).
+    let extra = copy(
+        d,
+        "extra",
+        |w| {
+            let st = safetensors::SafeTensors::deserialize(w).unwrap();
+            let mut all: Vec<(String, safetensors::tensor::TensorView)> = st
+                .tensors()
+                .into_iter()
+                .map(|(n, v)| (n.to_string(), v))
+                .collect();
+            let bias = st.tensor("fc2.bias").unwrap();
+            all.push(("blocks.9.reduce.conv.weight".into(), bias));
+            *w = safetensors::serialize(all, None).unwrap();
+        },
+        |_| {},
+    );
+    let e = err(&extra);
+    assert!(
+        e.contains("no place for") && e.contains("blocks.9.reduce.conv.weight"),
+        "{e}"
+    );
+    let zero = copy(d, "zero", |_| {}, |j| j["model"]["avg_pool"] = 0.into());
+    let e = err(&zero);
+    assert!(e.contains("avg_pool >= 1"), "{e}");
+
     let lone = d.join("lone.safetensors");
     fs::copy(shipped(), &lone).unwrap();
     let e = err(&lone);
