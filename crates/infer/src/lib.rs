@@ -51,6 +51,33 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// One navigation cycle from files (§3): the sideways pair → motion estimate and
+    /// rectification → dense disparity → the 0–255 map → network → boxes, order check,
+    /// waypoint and bearing; every stage timed.
+    Cycle {
+        /// First frame of the sideways move (with --rectified: the left view).
+        left: PathBuf,
+        /// Second frame.
+        right: PathBuf,
+        /// Exported model (`dftrain export`), its .json sidecar beside it.
+        #[arg(long, default_value = "models/demo.safetensors")]
+        model: PathBuf,
+        /// Camera calibration (ROS camera_info YAML); default: the Bebop 1's.
+        #[arg(long)]
+        intrinsics: Option<PathBuf>,
+        /// The pair is already rectified: skip the motion estimate.
+        #[arg(long)]
+        rectified: bool,
+        /// Disparities searched (0 .. N-1).
+        #[arg(long, default_value_t = 64)]
+        max_disparity: usize,
+        /// Write the map with the boxes and the waypoint here (PNG).
+        #[arg(long)]
+        overlay: Option<PathBuf>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// One network step on a disparity map (the 0–255 map `disparity` writes): the boxes
     /// (left to right, §4.2), the order check (§6.1), the waypoint — the centre of the
     /// biggest box (§3.2) — and its bearing, with timings.
@@ -96,6 +123,28 @@ pub fn run() -> Result<ExitCode> {
             )?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Cycle {
+            left,
+            right,
+            model,
+            intrinsics,
+            rectified,
+            max_disparity,
+            overlay,
+            json,
+        } => {
+            cycle(
+                &left,
+                &right,
+                &model,
+                intrinsics.as_deref(),
+                rectified,
+                max_disparity,
+                overlay.as_deref(),
+                json,
+            )?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Predict {
             map,
             model,
@@ -123,8 +172,6 @@ fn predict(
     json: bool,
 ) -> Result<()> {
     use deepfly_core::model::{Head, network_input};
-    use deepfly_core::target::decode;
-    use deepfly_core::waypoint::{Waypoint, choose_waypoint};
     use std::time::Instant;
     let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
@@ -132,7 +179,6 @@ fn predict(
         net::Network::load(model).with_context(|| format!("loading {}", model.display()))?;
     let load_ms = ms(t);
     let map = load_grey(map_path)?;
-    let frame = deepfly_core::FrameSize::new(map.width(), map.height());
     let t = Instant::now();
     let input = network_input(&map, &net.sidecar.model);
     let input_ms = ms(t);
@@ -160,61 +206,92 @@ fn predict(
         return Ok(());
     }
     let t = Instant::now();
-    let decoded = decode(&out, frame, &net.sidecar.target)
-        .with_context(|| format!("decoding the network's output for {}", map_path.display()))?;
-    let order = decoded.check_order();
-    let boxes = decoded.boxes();
-    let waypoint = choose_waypoint(&boxes, frame);
+    let step = decide(&out, &map, &net, map_path)?;
     let decode_ms = ms(t);
-    let k = match intrinsics {
-        Some(p) => Intrinsics::load_camera_info(p)?,
-        None => Intrinsics::BEBOP1,
-    }
-    .scaled_to(frame);
+    let k = intrinsics_for(intrinsics, step.frame)?;
     if let Some(o) = overlay {
-        let img = deepfly_core::draw::overlay(&map, &boxes, frame, 1.0);
-        let mut png = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-        write_atomic(o, &png).with_context(|| format!("writing {}", o.display()))?;
+        write_overlay(o, &map, &step)?;
     }
-    let wp = match waypoint {
-        Waypoint::NoNavigableSpace => serde_json::Value::Null,
-        Waypoint::Target { slot, pixel, .. } => {
-            let b = k.bearing(pixel);
-            serde_json::json!({
-                "slot": slot,
-                "pixel": [pixel.0, pixel.1],
-                "yaw_deg": b.yaw_rad.to_degrees(),
-                "pitch_deg": b.pitch_rad.to_degrees(),
-            })
-        }
-    };
     if json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "map": map_path,
-                "size": [frame.width, frame.height],
-                "model": model,
-                "boxes": boxes.iter().map(|b| [b.x0, b.y0, b.x1, b.y1]).collect::<Vec<_>>(),
-                "order_ok": order.is_ok(),
-                "order_failure": order.err().map(|e| e.to_string()),
-                "waypoint": wp,
-                "timings_ms": {"load": load_ms, "input": input_ms, "forward": forward_ms, "decode": decode_ms},
-            })
-        );
+        let mut j = step.json(&k);
+        j["map"] = serde_json::json!(map_path);
+        j["model"] = serde_json::json!(model);
+        j["timings_ms"] = serde_json::json!({"load": load_ms, "input": input_ms, "forward": forward_ms, "decode": decode_ms});
+        println!("{j}");
     } else {
-        println!("{}: {} boxes", map_path.display(), boxes.len());
-        for (i, b) in boxes.iter().enumerate() {
+        println!("{}: {} boxes", map_path.display(), step.boxes.len());
+        step.print(&k);
+        println!("  network {forward_ms:.1} ms (model load {load_ms:.1} ms)");
+    }
+    Ok(())
+}
+
+/// What the network's output means for the vehicle: boxes, the order check, the waypoint.
+struct Decision {
+    frame: deepfly_core::FrameSize,
+    boxes: Vec<deepfly_core::NavBox>,
+    order: Result<(), deepfly_core::target::OrderFailure>,
+    waypoint: deepfly_core::waypoint::Waypoint,
+}
+
+fn decide(
+    out: &[f32],
+    map: &image::GrayImage,
+    net: &net::Network,
+    what: &Path,
+) -> Result<Decision> {
+    use deepfly_core::model::Head;
+    if net.sidecar.model.head != Head::Boxes {
+        anyhow::bail!("the model predicts counts, not boxes: no waypoint from it");
+    }
+    let frame = deepfly_core::FrameSize::new(map.width(), map.height());
+    let decoded = deepfly_core::target::decode(out, frame, &net.sidecar.target)
+        .with_context(|| format!("decoding the network's output for {}", what.display()))?;
+    let boxes = decoded.boxes();
+    Ok(Decision {
+        frame,
+        order: decoded.check_order(),
+        waypoint: deepfly_core::waypoint::choose_waypoint(&boxes, frame),
+        boxes,
+    })
+}
+
+impl Decision {
+    fn json(&self, k: &Intrinsics) -> serde_json::Value {
+        use deepfly_core::waypoint::Waypoint;
+        let wp = match self.waypoint {
+            Waypoint::NoNavigableSpace => serde_json::Value::Null,
+            Waypoint::Target { slot, pixel, .. } => {
+                let b = k.bearing(pixel);
+                serde_json::json!({
+                    "slot": slot,
+                    "pixel": [pixel.0, pixel.1],
+                    "yaw_deg": b.yaw_rad.to_degrees(),
+                    "pitch_deg": b.pitch_rad.to_degrees(),
+                })
+            }
+        };
+        serde_json::json!({
+            "size": [self.frame.width, self.frame.height],
+            "boxes": self.boxes.iter().map(|b| [b.x0, b.y0, b.x1, b.y1]).collect::<Vec<_>>(),
+            "order_ok": self.order.is_ok(),
+            "order_failure": self.order.err().map(|e| e.to_string()),
+            "waypoint": wp,
+        })
+    }
+
+    fn print(&self, k: &Intrinsics) {
+        use deepfly_core::waypoint::Waypoint;
+        for (i, b) in self.boxes.iter().enumerate() {
             println!(
                 "  slot {i}: x {:.0}–{:.0}, y {:.0}–{:.0}",
                 b.x0, b.x1, b.y0, b.y1
             );
         }
-        if let Err(e) = order {
+        if let Err(e) = self.order {
             println!("  network failure (§6.1): {e}; a vehicle would hover");
         }
-        match waypoint {
+        match self.waypoint {
             Waypoint::NoNavigableSpace => println!("  no navigable space: hover"),
             Waypoint::Target { slot, pixel, .. } => {
                 let b = k.bearing(pixel);
@@ -227,7 +304,121 @@ fn predict(
                 );
             }
         }
-        println!("  network {forward_ms:.1} ms (model load {load_ms:.1} ms)");
+    }
+}
+
+fn intrinsics_for(path: Option<&Path>, frame: deepfly_core::FrameSize) -> Result<Intrinsics> {
+    Ok(match path {
+        Some(p) => Intrinsics::load_camera_info(p)?,
+        None => Intrinsics::BEBOP1,
+    }
+    .scaled_to(frame))
+}
+
+fn write_overlay(out: &Path, map: &image::GrayImage, d: &Decision) -> Result<()> {
+    let img = deepfly_core::draw::overlay(map, &d.boxes, d.frame, 1.0);
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    write_atomic(out, &png).with_context(|| format!("writing {}", out.display()))
+}
+
+/// The frames → dense disparity of the left view (rectified first unless `rectified`).
+fn pair_to_disparity(
+    left: &Path,
+    right: &Path,
+    k: &Intrinsics,
+    rectified: bool,
+    max_disparity: usize,
+) -> Result<(
+    deepfly_stereo::StereoOutput,
+    Option<deepfly_stereo::rectify::MotionEstimate>,
+)> {
+    let l = load_grey(left)?;
+    let r = load_grey(right)?;
+    let cfg = SgmConfig {
+        max_disparity,
+        ..SgmConfig::default()
+    };
+    if rectified {
+        let out = match_rectified(&l, &r, &cfg)
+            .with_context(|| format!("matching {} and {}", left.display(), right.display()))?;
+        Ok((out, None))
+    } else {
+        let p =
+            translation_pair(&l, &r, k, &RectifyConfig::default(), &cfg).with_context(|| {
+                format!(
+                    "turning {} and {} into a map",
+                    left.display(),
+                    right.display()
+                )
+            })?;
+        Ok((p.stereo, Some(p.rectified.estimate)))
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn cycle(
+    left: &Path,
+    right: &Path,
+    model: &Path,
+    intrinsics: Option<&Path>,
+    rectified: bool,
+    max_disparity: usize,
+    overlay: Option<&Path>,
+    json: bool,
+) -> Result<()> {
+    use deepfly_core::model::network_input;
+    use std::time::Instant;
+    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+    let mut net =
+        net::Network::load(model).with_context(|| format!("loading {}", model.display()))?;
+    let camera = match intrinsics {
+        Some(p) => Intrinsics::load_camera_info(p)?,
+        None => Intrinsics::BEBOP1,
+    };
+    let t = Instant::now();
+    let (stereo, estimate) = pair_to_disparity(left, right, &camera, rectified, max_disparity)?;
+    let pair_ms = ms(t);
+    let t = Instant::now();
+    let map = stereo.grey(&NormaliseConfig::default());
+    let normalise_ms = ms(t);
+    let t = Instant::now();
+    let input = network_input(&map, &net.sidecar.model);
+    let out = net.forward(&input)?;
+    let network_ms = ms(t);
+    let t = Instant::now();
+    let step = decide(&out, &map, &net, left)?;
+    let decode_ms = ms(t);
+    let k = camera.scaled_to(step.frame);
+    if let Some(o) = overlay {
+        write_overlay(o, &map, &step)?;
+    }
+    let stereo_ms = stereo.timings.total_ms;
+    let total = pair_ms + normalise_ms + network_ms + decode_ms;
+    if json {
+        let mut j = step.json(&k);
+        j["motion"] = serde_json::json!(estimate);
+        j["timings_ms"] = serde_json::json!({
+            "load_rectify": pair_ms - stereo_ms,
+            "stereo": stereo_ms,
+            "normalise": normalise_ms,
+            "network": network_ms,
+            "decode": decode_ms,
+            "total": total,
+        });
+        println!("{j}");
+    } else {
+        println!(
+            "{} + {}: {} boxes",
+            left.display(),
+            right.display(),
+            step.boxes.len()
+        );
+        step.print(&k);
+        println!(
+            "  frames + rectify {:.1} ms, stereo {stereo_ms:.1} ms, network {network_ms:.1} ms; cycle {total:.1} ms",
+            pair_ms - stereo_ms
+        );
     }
     Ok(())
 }
@@ -247,27 +438,8 @@ fn disparity(
         Some(p) => Intrinsics::load_camera_info(p)?,
         None => Intrinsics::BEBOP1,
     };
-    let l = load_grey(left)?;
-    let r = load_grey(right)?;
-    let cfg = SgmConfig {
-        max_disparity,
-        ..SgmConfig::default()
-    };
-    let (out, estimate) = if rectified {
-        let out = match_rectified(&l, &r, &cfg)
-            .with_context(|| format!("matching {} and {}", left.display(), right.display()))?;
-        (out, None)
-    } else {
-        let p =
-            translation_pair(&l, &r, &k, &RectifyConfig::default(), &cfg).with_context(|| {
-                format!(
-                    "turning {} and {} into a map",
-                    left.display(),
-                    right.display()
-                )
-            })?;
-        (p.stereo, Some(p.rectified.estimate))
-    };
+    let (out, estimate) = pair_to_disparity(left, right, &k, rectified, max_disparity)?;
+    let size = (out.disparity.size.width, out.disparity.size.height);
     let grey = out.grey(&NormaliseConfig::default());
     let mut png = Vec::new();
     grey.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
@@ -279,7 +451,7 @@ fn disparity(
         println!(
             "{}",
             serde_json::json!({
-                "size": [l.width(), l.height()],
+                "size": [size.0, size.1],
                 "max_disparity": max_disparity,
                 "matched_fraction": out.matched_fraction,
                 "motion": estimate,
@@ -291,8 +463,8 @@ fn disparity(
         eprintln!(
             "{}: {}x{}, {:.1} % matched before filling, {:.1} ms",
             output.display(),
-            l.width(),
-            l.height(),
+            size.0,
+            size.1,
             100.0 * out.matched_fraction,
             out.timings.total_ms
         );

@@ -203,3 +203,47 @@ fn predict_a_sample_map() {
     ]);
     fails_with(&o, "junk.png");
 }
+
+/// `dfinfer cycle` on a rectified scene of ../shared equals `dfinfer disparity` followed by
+/// `dfinfer predict` on the map it wrote (the same stages composed through a PNG), and times
+/// every stage.
+#[test]
+fn cycle_is_disparity_then_predict() {
+    let Some(scene) = deepfly_core::shared::locate("stereo/motorcycle_640x368") else {
+        return;
+    };
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let model = root.join("models/demo.safetensors");
+    let dir = tempfile::tempdir().unwrap();
+    let map = dir.path().join("map.png");
+    let (l, r) = (scene.join("left.png"), scene.join("right.png"));
+    let (l, r, m) = (
+        l.to_str().unwrap(),
+        r.to_str().unwrap(),
+        model.to_str().unwrap(),
+    );
+    let o = dfinfer(&["cycle", l, r, "--rectified", "--model", m, "--json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let cycle: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = dfinfer(&[
+        "disparity",
+        l,
+        r,
+        "-o",
+        map.to_str().unwrap(),
+        "--rectified",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = dfinfer(&["predict", map.to_str().unwrap(), "--model", m, "--json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let predict: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for key in ["boxes", "order_ok", "waypoint", "size"] {
+        assert_eq!(cycle[key], predict[key], "{key}");
+    }
+    let t = &cycle["timings_ms"];
+    let stages = ["load_rectify", "stereo", "normalise", "network", "decode"];
+    let sum: f64 = stages.iter().map(|k| t[*k].as_f64().unwrap()).sum();
+    assert!(stages.iter().all(|k| t[*k].as_f64().unwrap() >= 0.0));
+    assert!((sum - t["total"].as_f64().unwrap()).abs() < 1e-6);
+    assert!(t["stereo"].as_f64().unwrap() > 0.0 && t["network"].as_f64().unwrap() > 0.0);
+}
