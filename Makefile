@@ -42,7 +42,7 @@ DFTRAIN = $(CARGO) run --quiet --locked -p deepfly-train --bin dftrain --
 model:
 	# A finished dataset has its manifest; an interrupted one resumes.
 	test -f datasets/synth-1500/manifest.json || $(DFTRAIN) data synth --env all --count 1500 --seed 11 -o datasets/synth-1500 --val-every 10
-	rm -rf $(MODEL_RUN)
+	@test ! -e $(MODEL_RUN) || { echo "$(MODEL_RUN) exists: move it away or set MODEL_RUN=..."; exit 1; }
 	$(DFTRAIN) fit configs/demo.toml --run $(MODEL_RUN)
 	mkdir -p models
 	$(DFTRAIN) export $(MODEL_RUN) -o models/demo.safetensors

@@ -28,25 +28,14 @@ pub enum Command {
     /// rectified, and the map of the left view (whichever frame that is) is written as the
     /// 0–255 map the network sees.
     Disparity {
-        /// First frame (with --rectified: the left view). Colour images are converted to grey.
-        left: PathBuf,
-        /// Second frame (with --rectified: the right view).
-        right: PathBuf,
+        #[command(flatten)]
+        pair: Pair,
         /// 8-bit normalised disparity PNG.
         #[arg(short, long)]
         output: PathBuf,
         /// Also write float32 disparity as PFM (rows bottom-to-top, inf = no estimate).
         #[arg(long)]
         raw: Option<PathBuf>,
-        /// Camera calibration (ROS camera_info YAML); default: the Bebop 1's.
-        #[arg(long)]
-        intrinsics: Option<PathBuf>,
-        /// The pair is already rectified (epipolar lines are rows): skip rectification.
-        #[arg(long)]
-        rectified: bool,
-        /// Disparities searched (0 .. N-1).
-        #[arg(long, default_value_t = 64)]
-        max_disparity: usize,
         /// Print stage timings and match statistics as JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -55,22 +44,11 @@ pub enum Command {
     /// rectification → dense disparity → the 0–255 map → network → boxes, order check,
     /// waypoint and bearing; every stage timed.
     Cycle {
-        /// First frame of the sideways move (with --rectified: the left view).
-        left: PathBuf,
-        /// Second frame.
-        right: PathBuf,
+        #[command(flatten)]
+        pair: Pair,
         /// Exported model (`dftrain export`), its .json sidecar beside it.
         #[arg(long, default_value = "models/demo.safetensors")]
         model: PathBuf,
-        /// Camera calibration (ROS camera_info YAML); default: the Bebop 1's.
-        #[arg(long)]
-        intrinsics: Option<PathBuf>,
-        /// The pair is already rectified: skip the motion estimate.
-        #[arg(long)]
-        rectified: bool,
-        /// Disparities searched (0 .. N-1).
-        #[arg(long, default_value_t = 64)]
-        max_disparity: usize,
         /// Write the map with the boxes and the waypoint here (PNG).
         #[arg(long)]
         overlay: Option<PathBuf>,
@@ -99,50 +77,42 @@ pub enum Command {
     },
 }
 
+/// Two frames of the sideways move and how to turn them into a map.
+#[derive(Debug, clap::Args)]
+pub struct Pair {
+    /// First frame (with --rectified: the left view). Colour images are converted to grey.
+    pub left: PathBuf,
+    /// Second frame (with --rectified: the right view).
+    pub right: PathBuf,
+    /// Camera calibration (ROS camera_info YAML); default: the Bebop 1's.
+    #[arg(long)]
+    pub intrinsics: Option<PathBuf>,
+    /// The pair is already rectified (epipolar lines are rows): skip rectification.
+    #[arg(long)]
+    pub rectified: bool,
+    /// Disparities searched (0 .. N-1).
+    #[arg(long, default_value_t = 64)]
+    pub max_disparity: usize,
+}
+
 pub fn run() -> Result<ExitCode> {
     match Cli::parse().command {
         Command::Disparity {
-            left,
-            right,
+            pair,
             output,
             raw,
-            intrinsics,
-            rectified,
-            max_disparity,
             json,
         } => {
-            disparity(
-                &left,
-                &right,
-                &output,
-                raw.as_deref(),
-                intrinsics.as_deref(),
-                rectified,
-                max_disparity,
-                json,
-            )?;
+            disparity(&pair, &output, raw.as_deref(), json)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Cycle {
-            left,
-            right,
+            pair,
             model,
-            intrinsics,
-            rectified,
-            max_disparity,
             overlay,
             json,
         } => {
-            cycle(
-                &left,
-                &right,
-                &model,
-                intrinsics.as_deref(),
-                rectified,
-                max_disparity,
-                overlay.as_deref(),
-                json,
-            )?;
+            cycle(&pair, &model, overlay.as_deref(), json)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Predict {
@@ -208,7 +178,7 @@ fn predict(
     let t = Instant::now();
     let step = decide(&out, &map, &net, map_path)?;
     let decode_ms = ms(t);
-    let k = intrinsics_for(intrinsics, step.frame)?;
+    let k = camera(intrinsics)?.scaled_to(step.frame);
     if let Some(o) = overlay {
         write_overlay(o, &map, &step)?;
     }
@@ -307,12 +277,12 @@ impl Decision {
     }
 }
 
-fn intrinsics_for(path: Option<&Path>, frame: deepfly_core::FrameSize) -> Result<Intrinsics> {
+/// The calibration file's intrinsics, or the Bebop 1's.
+fn camera(path: Option<&Path>) -> Result<Intrinsics> {
     Ok(match path {
         Some(p) => Intrinsics::load_camera_info(p)?,
         None => Intrinsics::BEBOP1,
-    }
-    .scaled_to(frame))
+    })
 }
 
 fn write_overlay(out: &Path, map: &image::GrayImage, d: &Decision) -> Result<()> {
@@ -324,22 +294,20 @@ fn write_overlay(out: &Path, map: &image::GrayImage, d: &Decision) -> Result<()>
 
 /// The frames → dense disparity of the left view (rectified first unless `rectified`).
 fn pair_to_disparity(
-    left: &Path,
-    right: &Path,
+    pair: &Pair,
     k: &Intrinsics,
-    rectified: bool,
-    max_disparity: usize,
 ) -> Result<(
     deepfly_stereo::StereoOutput,
     Option<deepfly_stereo::rectify::MotionEstimate>,
 )> {
+    let (left, right) = (&pair.left, &pair.right);
     let l = load_grey(left)?;
     let r = load_grey(right)?;
     let cfg = SgmConfig {
-        max_disparity,
+        max_disparity: pair.max_disparity,
         ..SgmConfig::default()
     };
-    if rectified {
+    if pair.rectified {
         let out = match_rectified(&l, &r, &cfg)
             .with_context(|| format!("matching {} and {}", left.display(), right.display()))?;
         Ok((out, None))
@@ -356,28 +324,16 @@ fn pair_to_disparity(
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn cycle(
-    left: &Path,
-    right: &Path,
-    model: &Path,
-    intrinsics: Option<&Path>,
-    rectified: bool,
-    max_disparity: usize,
-    overlay: Option<&Path>,
-    json: bool,
-) -> Result<()> {
+fn cycle(pair: &Pair, model: &Path, overlay: Option<&Path>, json: bool) -> Result<()> {
+    let (left, right) = (&pair.left, &pair.right);
     use deepfly_core::model::network_input;
     use std::time::Instant;
     let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
     let mut net =
         net::Network::load(model).with_context(|| format!("loading {}", model.display()))?;
-    let camera = match intrinsics {
-        Some(p) => Intrinsics::load_camera_info(p)?,
-        None => Intrinsics::BEBOP1,
-    };
+    let camera = camera(pair.intrinsics.as_deref())?;
     let t = Instant::now();
-    let (stereo, estimate) = pair_to_disparity(left, right, &camera, rectified, max_disparity)?;
+    let (stereo, estimate) = pair_to_disparity(pair, &camera)?;
     let pair_ms = ms(t);
     let t = Instant::now();
     let map = stereo.grey(&NormaliseConfig::default());
@@ -423,22 +379,9 @@ fn cycle(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn disparity(
-    left: &Path,
-    right: &Path,
-    output: &Path,
-    raw: Option<&Path>,
-    intrinsics: Option<&Path>,
-    rectified: bool,
-    max_disparity: usize,
-    json: bool,
-) -> Result<()> {
-    let k = match intrinsics {
-        Some(p) => Intrinsics::load_camera_info(p)?,
-        None => Intrinsics::BEBOP1,
-    };
-    let (out, estimate) = pair_to_disparity(left, right, &k, rectified, max_disparity)?;
+fn disparity(pair: &Pair, output: &Path, raw: Option<&Path>, json: bool) -> Result<()> {
+    let k = camera(pair.intrinsics.as_deref())?;
+    let (out, estimate) = pair_to_disparity(pair, &k)?;
     let size = (out.disparity.size.width, out.disparity.size.height);
     let grey = out.grey(&NormaliseConfig::default());
     let mut png = Vec::new();
@@ -452,7 +395,7 @@ fn disparity(
             "{}",
             serde_json::json!({
                 "size": [size.0, size.1],
-                "max_disparity": max_disparity,
+                "max_disparity": pair.max_disparity,
                 "matched_fraction": out.matched_fraction,
                 "motion": estimate,
                 "peak_rss_mb": peak_rss_mb(),
