@@ -75,15 +75,20 @@ pub fn overlay(map: &GrayImage, boxes: &[NavBox], frame: FrameSize, scale: f32) 
         draw_text(&mut rgb, x0 + 2, y0 + 2, 2, Rgb([255, 255, 255]), &label);
     }
     if let Waypoint::Target { pixel, .. } = choose_waypoint(boxes, frame) {
-        let (px, py) = (
-            (pixel.0 * scale).round() as i32,
-            (pixel.1 * scale).round() as i32,
-        );
-        for r in [6, 7, 8] {
-            draw_hollow_circle_mut(&mut rgb, (px, py), r, Rgb([255, 200, 0]));
-        }
+        waypoint_marker(&mut rgb, pixel, scale);
     }
     rgb
+}
+
+/// The waypoint circle (amber, 3 px) at map point `pixel`, for an image scaled by `scale`.
+pub fn waypoint_marker(rgb: &mut RgbImage, pixel: (f32, f32), scale: f32) {
+    let (px, py) = (
+        (pixel.0 * scale).round() as i32,
+        (pixel.1 * scale).round() as i32,
+    );
+    for r in [6, 7, 8] {
+        draw_hollow_circle_mut(rgb, (px, py), r, Rgb([255, 200, 0]));
+    }
 }
 
 /// A contact sheet of `(id, map, label)` tiles, `cols` per row, each map scaled by `scale`

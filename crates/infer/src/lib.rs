@@ -1,7 +1,15 @@
-//! dfinfer: the lean deepfly runtime. Today: dense disparity from a pair of files, and the
-//! network's forward pass without Burn ([`net`]).
+//! dfinfer: the lean deepfly runtime (no Burn): dense disparity from a pair of files, the
+//! network's forward pass ([`net`]), one navigation cycle ([`pipeline`]) and the flight loop
+//! ([`fly`]) with its frame sources and vehicle links ([`sources`], the simulator in
+//! [`simfly`]), and what a flight leaves behind ([`report`]).
 
+pub mod flight;
+pub mod fly;
 pub mod net;
+pub mod pipeline;
+pub mod report;
+pub mod simfly;
+pub mod sources;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -11,10 +19,11 @@ use deepfly_core::waypoint::Intrinsics;
 use deepfly_stereo::eval::load_grey;
 use deepfly_stereo::rectify::RectifyConfig;
 use deepfly_stereo::{SgmConfig, match_rectified, translation_pair};
+use pipeline::{Decision, Pipeline, Planner};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-/// deepfly runtime: disparity, and soon the network and the flight loop.
+/// deepfly runtime: disparity, the network, one cycle, and the flight loop.
 #[derive(Debug, Parser)]
 #[command(name = "dfinfer", version, about)]
 pub struct Cli {
@@ -56,6 +65,12 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Fly (§3, §5): frame A, the sideways move, frame B, the cycle, a leg towards the
+    /// waypoint, and again — in the simulator (`--source sim:forest`), on recorded frames or
+    /// image files; commands to the simulated vehicle or as JSON lines on stdout. Writes a
+    /// JSON line per cycle, an overlay per cycle, the trajectory (simulator) and a summary
+    /// in the layout of the paper's Table 1 to --out.
+    Fly(flight::FlyArgs),
     /// One network step on a disparity map (the 0–255 map `disparity` writes): the boxes
     /// (left to right, §4.2), the order check (§6.1), the waypoint — the centre of the
     /// biggest box (§3.2) — and its bearing, with timings.
@@ -115,6 +130,7 @@ pub fn run() -> Result<ExitCode> {
             cycle(&pair, &model, overlay.as_deref(), json)?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Fly(args) => flight::run(&args),
         Command::Predict {
             map,
             model,
@@ -149,13 +165,11 @@ fn predict(
         net::Network::load(model).with_context(|| format!("loading {}", model.display()))?;
     let load_ms = ms(t);
     let map = load_grey(map_path)?;
-    let t = Instant::now();
-    let input = network_input(&map, &net.sidecar.model);
-    let input_ms = ms(t);
-    let t = Instant::now();
-    let out = net.forward(&input)?;
-    let forward_ms = ms(t);
     if net.sidecar.model.head == Head::Count {
+        let t = Instant::now();
+        let input = network_input(&map, &net.sidecar.model);
+        let out = net.forward(&input)?;
+        let forward_ms = ms(t);
         let count = out
             .iter()
             .enumerate()
@@ -165,7 +179,7 @@ fn predict(
             println!(
                 "{}",
                 serde_json::json!({"map": map_path, "count": count, "logits": out,
-                    "timings_ms": {"load": load_ms, "input": input_ms, "forward": forward_ms}})
+                    "timings_ms": {"load": load_ms, "forward": forward_ms}})
             );
         } else {
             println!(
@@ -175,10 +189,13 @@ fn predict(
         }
         return Ok(());
     }
-    let t = Instant::now();
-    let step = decide(&out, &map, &net, map_path)?;
-    let decode_ms = ms(t);
-    let k = camera(intrinsics)?.scaled_to(step.frame);
+    let camera = camera(intrinsics)?;
+    let mut p = Pipeline::new(Some(net), Planner::Network, camera, SgmConfig::default())?;
+    let mut times = pipeline::StageTimes::default();
+    let step = p
+        .decide(&map, &mut times)
+        .with_context(|| format!("the network on {}", map_path.display()))?;
+    let k = camera.scaled_to(step.frame);
     if let Some(o) = overlay {
         write_overlay(o, &map, &step)?;
     }
@@ -186,99 +203,22 @@ fn predict(
         let mut j = step.json(&k);
         j["map"] = serde_json::json!(map_path);
         j["model"] = serde_json::json!(model);
-        j["timings_ms"] = serde_json::json!({"load": load_ms, "input": input_ms, "forward": forward_ms, "decode": decode_ms});
+        j["timings_ms"] =
+            serde_json::json!({"load": load_ms, "forward": times.network, "decode": times.decode});
         println!("{j}");
     } else {
         println!("{}: {} boxes", map_path.display(), step.boxes.len());
         step.print(&k);
-        println!("  network {forward_ms:.1} ms (model load {load_ms:.1} ms)");
+        println!(
+            "  network {:.1} ms (model load {load_ms:.1} ms)",
+            times.network
+        );
     }
     Ok(())
 }
 
-/// What the network's output means for the vehicle: boxes, the order check, the waypoint.
-struct Decision {
-    frame: deepfly_core::FrameSize,
-    boxes: Vec<deepfly_core::NavBox>,
-    order: Result<(), deepfly_core::target::OrderFailure>,
-    waypoint: deepfly_core::waypoint::Waypoint,
-}
-
-fn decide(
-    out: &[f32],
-    map: &image::GrayImage,
-    net: &net::Network,
-    what: &Path,
-) -> Result<Decision> {
-    use deepfly_core::model::Head;
-    if net.sidecar.model.head != Head::Boxes {
-        anyhow::bail!("the model predicts counts, not boxes: no waypoint from it");
-    }
-    let frame = deepfly_core::FrameSize::new(map.width(), map.height());
-    let decoded = deepfly_core::target::decode(out, frame, &net.sidecar.target)
-        .with_context(|| format!("decoding the network's output for {}", what.display()))?;
-    let boxes = decoded.boxes();
-    Ok(Decision {
-        frame,
-        order: decoded.check_order(),
-        waypoint: deepfly_core::waypoint::choose_waypoint(&boxes, frame),
-        boxes,
-    })
-}
-
-impl Decision {
-    fn json(&self, k: &Intrinsics) -> serde_json::Value {
-        use deepfly_core::waypoint::Waypoint;
-        let wp = match self.waypoint {
-            Waypoint::NoNavigableSpace => serde_json::Value::Null,
-            Waypoint::Target { slot, pixel, .. } => {
-                let b = k.bearing(pixel);
-                serde_json::json!({
-                    "slot": slot,
-                    "pixel": [pixel.0, pixel.1],
-                    "yaw_deg": b.yaw_rad.to_degrees(),
-                    "pitch_deg": b.pitch_rad.to_degrees(),
-                })
-            }
-        };
-        serde_json::json!({
-            "size": [self.frame.width, self.frame.height],
-            "boxes": self.boxes.iter().map(|b| [b.x0, b.y0, b.x1, b.y1]).collect::<Vec<_>>(),
-            "order_ok": self.order.is_ok(),
-            "order_failure": self.order.err().map(|e| e.to_string()),
-            "waypoint": wp,
-        })
-    }
-
-    fn print(&self, k: &Intrinsics) {
-        use deepfly_core::waypoint::Waypoint;
-        for (i, b) in self.boxes.iter().enumerate() {
-            println!(
-                "  slot {i}: x {:.0}–{:.0}, y {:.0}–{:.0}",
-                b.x0, b.x1, b.y0, b.y1
-            );
-        }
-        if let Err(e) = self.order {
-            println!("  network failure (§6.1): {e}; a vehicle would hover");
-        }
-        match self.waypoint {
-            Waypoint::NoNavigableSpace => println!("  no navigable space: hover"),
-            Waypoint::Target { slot, pixel, .. } => {
-                let b = k.bearing(pixel);
-                println!(
-                    "  waypoint: slot {slot} centre ({:.1}, {:.1}), yaw {:+.1}°, pitch {:+.1}°",
-                    pixel.0,
-                    pixel.1,
-                    b.yaw_rad.to_degrees(),
-                    b.pitch_rad.to_degrees()
-                );
-            }
-        }
-    }
-}
-
 /// The calibration file's intrinsics, or the Bebop 1's.
-fn camera(path: Option<&Path>) -> Result<Intrinsics> {
+pub(crate) fn camera(path: Option<&Path>) -> Result<Intrinsics> {
     Ok(match path {
         Some(p) => Intrinsics::load_camera_info(p)?,
         None => Intrinsics::BEBOP1,
@@ -286,7 +226,12 @@ fn camera(path: Option<&Path>) -> Result<Intrinsics> {
 }
 
 fn write_overlay(out: &Path, map: &image::GrayImage, d: &Decision) -> Result<()> {
-    let img = deepfly_core::draw::overlay(map, &d.boxes, d.frame, 1.0);
+    let mut img = deepfly_core::draw::overlay(map, &d.boxes, d.frame, 1.0);
+    if d.boxes.is_empty()
+        && let Some(aim) = d.aim
+    {
+        deepfly_core::draw::waypoint_marker(&mut img, aim.pixel, 1.0);
+    }
     let mut png = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
     write_atomic(out, &png).with_context(|| format!("writing {}", out.display()))
@@ -325,41 +270,37 @@ fn pair_to_disparity(
 }
 
 fn cycle(pair: &Pair, model: &Path, overlay: Option<&Path>, json: bool) -> Result<()> {
-    let (left, right) = (&pair.left, &pair.right);
-    use deepfly_core::model::network_input;
     use std::time::Instant;
-    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
-    let mut net =
-        net::Network::load(model).with_context(|| format!("loading {}", model.display()))?;
+    let (left, right) = (&pair.left, &pair.right);
+    let net = net::Network::load(model).with_context(|| format!("loading {}", model.display()))?;
     let camera = camera(pair.intrinsics.as_deref())?;
+    let sgm = SgmConfig {
+        max_disparity: pair.max_disparity,
+        ..SgmConfig::default()
+    };
+    let mut p = Pipeline::new(Some(net), Planner::Network, camera, sgm)?;
     let t = Instant::now();
-    let (stereo, estimate) = pair_to_disparity(pair, &camera)?;
-    let pair_ms = ms(t);
-    let t = Instant::now();
-    let map = stereo.grey(&NormaliseConfig::default());
-    let normalise_ms = ms(t);
-    let t = Instant::now();
-    let input = network_input(&map, &net.sidecar.model);
-    let out = net.forward(&input)?;
-    let network_ms = ms(t);
-    let t = Instant::now();
-    let step = decide(&out, &map, &net, left)?;
-    let decode_ms = ms(t);
+    let (a, b) = (load_grey(left)?, load_grey(right)?);
+    let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    let out = p
+        .run(&a, &b, pair.rectified)
+        .with_context(|| format!("one cycle on {} and {}", left.display(), right.display()))?;
+    let step = &out.decision;
     let k = camera.scaled_to(step.frame);
     if let Some(o) = overlay {
-        write_overlay(o, &map, &step)?;
+        write_overlay(o, &out.map, step)?;
     }
-    let stereo_ms = stereo.timings.total_ms;
-    let total = pair_ms + normalise_ms + network_ms + decode_ms;
+    let t = out.times;
+    let total = load_ms + t.total;
     if json {
         let mut j = step.json(&k);
-        j["motion"] = serde_json::json!(estimate);
+        j["motion"] = serde_json::json!(out.estimate);
         j["timings_ms"] = serde_json::json!({
-            "load_rectify": pair_ms - stereo_ms,
-            "stereo": stereo_ms,
-            "normalise": normalise_ms,
-            "network": network_ms,
-            "decode": decode_ms,
+            "load_rectify": load_ms + t.rectify,
+            "stereo": t.stereo,
+            "normalise": t.normalise,
+            "network": t.network,
+            "decode": t.decode,
             "total": total,
         });
         println!("{j}");
@@ -372,8 +313,10 @@ fn cycle(pair: &Pair, model: &Path, overlay: Option<&Path>, json: bool) -> Resul
         );
         step.print(&k);
         println!(
-            "  frames + rectify {:.1} ms, stereo {stereo_ms:.1} ms, network {network_ms:.1} ms; cycle {total:.1} ms",
-            pair_ms - stereo_ms
+            "  frames + rectify {:.1} ms, stereo {:.1} ms, network {:.1} ms; cycle {total:.1} ms",
+            load_ms + t.rectify,
+            t.stereo,
+            t.network
         );
     }
     Ok(())

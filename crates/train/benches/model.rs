@@ -79,6 +79,7 @@ fn main() {
         &net_enum,
         &model_spec,
         Default::default(),
+        Default::default(),
         &weights,
         "bench",
     )

@@ -67,14 +67,17 @@ pub fn export(run: &Path, out: &Path, which: Which) -> Result<Sidecar> {
             .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
     };
     let source = format!("{}/{}", name(run), name(&dir));
-    export_net(&net, &cfg.model, cfg.target, out, &source)
+    let normalise = crate::synth::dataset_normalise(&cfg.data.dataset)?;
+    export_net(&net, &cfg.model, cfg.target, normalise, out, &source)
 }
 
-/// Writes `net` (built from `model`) as `out` + its sidecar.
+/// Writes `net` (built from `model`) as `out` + its sidecar; `normalise` is how the maps it
+/// was trained on were made, so that dfinfer makes its maps the same way.
 pub fn export_net(
     net: &Net,
     model: &deepfly_core::model::ModelSpec,
     target: deepfly_core::target::TargetConfig,
+    normalise: NormaliseConfig,
     out: &Path,
     source: &str,
 ) -> Result<Sidecar> {
@@ -96,7 +99,7 @@ pub fn export_net(
         format: deepfly_core::model::FORMAT.into(),
         version: deepfly_core::model::VERSION,
         model: model.clone(),
-        normalise: NormaliseConfig::default(),
+        normalise,
         target,
         parameters: net.num_params(),
         trainable_parameters: trainable_parameter_count(net),

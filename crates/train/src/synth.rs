@@ -73,6 +73,21 @@ pub struct SynthFile {
     pub normalise: NormaliseConfig,
 }
 
+/// How the maps of the dataset in `dir` were normalised: the `normalise` settings its
+/// `synth.json` records (`dftrain data synth`), else the default (`data from-pairs` and
+/// hand-made datasets use it). The exported model carries this so that dfinfer makes its maps
+/// as the network was trained on them.
+pub fn dataset_normalise(dir: &Path) -> Result<NormaliseConfig> {
+    let p = dir.join("synth.json");
+    if !p.exists() {
+        return Ok(NormaliseConfig::default());
+    }
+    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+    let run: SynthRun = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a synth run's settings", p.display()))?;
+    Ok(run.normalise)
+}
+
 /// Result of one sample.
 enum Outcome {
     Written,
@@ -374,4 +389,43 @@ fn sibling(path: &Path, suffix: &str) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
     name.push(suffix);
     path.with_file_name(name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dataset_normalise_reads_synth_json() {
+        let dir = tempfile::tempdir().unwrap();
+        // No synth.json: the default.
+        assert_eq!(
+            dataset_normalise(dir.path()).unwrap(),
+            NormaliseConfig::default()
+        );
+        let normalise = NormaliseConfig {
+            high_percentile: 95.0,
+            invalid_grey: 200,
+        };
+        let run = SynthRun {
+            seed: 1,
+            count: 2,
+            truth: false,
+            val_every: 0,
+            unlabelled: 0,
+            raw: false,
+            max_disparity: 64,
+            normalise,
+            sim: SynthConfig::default(),
+        };
+        std::fs::write(
+            dir.path().join("synth.json"),
+            serde_json::to_vec(&run).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(dataset_normalise(dir.path()).unwrap(), normalise);
+        std::fs::write(dir.path().join("synth.json"), b"{").unwrap();
+        let e = dataset_normalise(dir.path()).unwrap_err();
+        assert!(format!("{e:#}").contains("synth.json"), "{e:#}");
+    }
 }

@@ -58,7 +58,15 @@ fn lean_runtime_matches_burn_on_the_paper_network() {
     dev.seed(5);
     let net = spec.init(&dev).unwrap();
     let out = dir.path().join("paper.safetensors");
-    export_net(&net, &spec, Default::default(), &out, "test").unwrap();
+    export_net(
+        &net,
+        &spec,
+        Default::default(),
+        Default::default(),
+        &out,
+        "test",
+    )
+    .unwrap();
     let mut lean = Network::load(&out).unwrap();
     let ds = Dataset::open(repo().join("datasets/sample")).unwrap();
     let id = &ds.answered(None)[0].id;
