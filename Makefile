@@ -1,24 +1,26 @@
 # deepfly: two commands set everything up on a fresh machine.
-#   make demo   the main job on the bundled default (for now: check, summarise and preview datasets/sample,
-#               and one network step of the shipped model on a sample map)
+#   make demo   the main job on the bundled default: check and preview datasets/sample, one network
+#               step of the shipped model, flights in the simulator (three environments, two lights,
+#               three planners) and the paper's Table 2 depth check, all into out/demo
 #   make test   exactly what CI runs: format check, clippy -D warnings, every test
 #   make bench  benchmarks, writing target/bench/*.json and *.md
 
 CARGO ?= cargo
-DEMO_OUT ?= target/demo
+DEMO_OUT ?= out/demo
+DFINFER = $(CARGO) run --quiet --locked -p deepfly-infer --bin dfinfer --
 
 .PHONY: all demo test fmt clippy unit bench sample model clean
 
 all: test
 
 demo:
-	$(CARGO) build -p deepfly-train --bin dftrain
-	./target/debug/dftrain data check datasets/sample
-	./target/debug/dftrain data stats datasets/sample
-	./target/debug/dftrain data preview datasets/sample -o $(DEMO_OUT)/sample-sheet.png
-	$(CARGO) build -p deepfly-infer --bin dfinfer
-	./target/debug/dfinfer predict datasets/sample/maps/000014.png --model models/demo.safetensors --overlay $(DEMO_OUT)/predict-000014.png
-	@echo "demo: open $(DEMO_OUT)/sample-sheet.png and $(DEMO_OUT)/predict-000014.png"
+	$(DFTRAIN) data check datasets/sample
+	$(DFTRAIN) data stats datasets/sample
+	$(DFTRAIN) data preview datasets/sample -o $(DEMO_OUT)/sample-sheet.png
+	$(DFINFER) predict datasets/sample/maps/000014.png --model models/demo.safetensors --overlay $(DEMO_OUT)/predict-000014.png
+	$(DFINFER) fly --source sim:forest,road,hall:1 --lighting normal,backlit --planner network,labeller,scanline --legs 6 --config configs/fly.toml --out $(DEMO_OUT)/fly
+	$(DFINFER) depth-eval --source sim:forest,road,open,corridor,hall,stairs:1 --count 24 --out $(DEMO_OUT)/depth.json
+	@echo "demo: see $(DEMO_OUT)/fly/summary.md, $(DEMO_OUT)/fly/*/trajectory.png and overlay-*.png, $(DEMO_OUT)/depth.md"
 
 test: fmt clippy unit
 

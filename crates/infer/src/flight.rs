@@ -267,3 +267,41 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
     eprintln!("summary: {}", p.display());
     Ok(ExitCode::SUCCESS)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// configs/fly.toml documents every key with its default.
+    #[test]
+    fn the_shipped_config_is_the_default() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/fly.toml");
+        let f: FlyFile = deepfly_core::config::load_toml(&p).unwrap();
+        assert_eq!(f, FlyFile::default());
+    }
+
+    #[test]
+    fn sources_parse() {
+        match parse_source("sim:forest,road:7").unwrap() {
+            Source::Sim { envs, seed } => {
+                assert_eq!(envs, vec![Env::Forest, Env::Road]);
+                assert_eq!(seed, 7);
+            }
+            _ => panic!(),
+        }
+        assert!(matches!(
+            parse_source("sim:hall").unwrap(),
+            Source::Sim { seed: 1, .. }
+        ));
+        assert!(matches!(
+            parse_source("replay:r").unwrap(),
+            Source::Replay(_)
+        ));
+        let e = parse_source("files:a.png").err().unwrap().to_string();
+        assert!(e.contains("at least two frames"), "{e}");
+        let e = parse_source("sim:forest:x").err().unwrap().to_string();
+        assert!(e.contains("\"x\" is not a number"), "{e}");
+        let e = parse_source("camera:0").err().unwrap().to_string();
+        assert!(e.contains("expected sim:ENV"), "{e}");
+    }
+}

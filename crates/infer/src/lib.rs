@@ -3,6 +3,7 @@
 //! ([`fly`]) with its frame sources and vehicle links ([`sources`], the simulator in
 //! [`simfly`]), and what a flight leaves behind ([`report`]).
 
+pub mod deptheval;
 pub mod flight;
 pub mod fly;
 pub mod net;
@@ -71,6 +72,10 @@ pub enum Command {
     /// JSON line per cycle, an overlay per cycle, the trajectory (simulator) and a summary
     /// in the layout of the paper's Table 1 to --out.
     Fly(flight::FlyArgs),
+    /// The paper's Table 2 in the simulator: mean depth error of the translation stereo for
+    /// true depths < 2 m, 2–5 m and 5–10 m, each pair rectified from its own motion estimate,
+    /// the baseline from odometry (and, for comparison, the commanded slide).
+    DepthEval(deptheval::DepthArgs),
     /// One network step on a disparity map (the 0–255 map `disparity` writes): the boxes
     /// (left to right, §4.2), the order check (§6.1), the waypoint — the centre of the
     /// biggest box (§3.2) — and its bearing, with timings.
@@ -131,6 +136,10 @@ pub fn run() -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Fly(args) => flight::run(&args),
+        Command::DepthEval(args) => {
+            deptheval::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Predict {
             map,
             model,

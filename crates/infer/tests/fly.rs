@@ -174,3 +174,39 @@ fn bad_settings_are_named() {
     assert!(!o.status.success());
     assert!(text(&o).contains("nowhere.json"), "{}", text(&o));
 }
+
+/// `dfinfer depth-eval` (paper Table 2) on simulated manoeuvres. Bounds from the geometry:
+/// depth error is `Z² · δd / (fx · B)`; with fx 396 px and B 0.25 m, one pixel of disparity
+/// error is 0.25 m at 5 m and 1.0 m at 10 m. Sub-pixel matching must keep the median error
+/// under those, and the error must grow with depth.
+#[test]
+fn depth_eval_reproduces_table_2_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("depth.json");
+    let o = dfinfer(&[
+        "depth-eval",
+        "--source",
+        "sim:forest,road,open,hall:3",
+        "--count",
+        "8",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let bins = r["bins"].as_array().unwrap();
+    assert_eq!(bins.len(), 3);
+    let med = |i: usize| bins[i]["median_error_m"].as_f64().unwrap();
+    assert!(
+        bins.iter().all(|b| b["pixels"].as_u64().unwrap() > 1000),
+        "{r}"
+    );
+    assert!(med(1) < 0.25, "2-5 m median {}", med(1));
+    assert!(med(2) < 1.0, "5-10 m median {}", med(2));
+    assert!(med(2) > med(1), "error grows with depth: {r}");
+    let md = std::fs::read_to_string(dir.path().join("depth.md")).unwrap();
+    assert!(
+        md.contains("| depth range | < 2 m | 2 - 5 m | 5 - 10 m |"),
+        "{md}"
+    );
+}
