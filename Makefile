@@ -62,7 +62,8 @@ bench:
 	$(CARGO) bench -p deepfly-train --bench synth --locked
 	python3 -c "import torch" 2>/dev/null || python3 -m pip install --quiet torch
 	$(CARGO) bench -p deepfly-train --bench model --locked
-	@echo "bench: see target/bench/{core,stereo,sim,synth,model}.md"
+	$(CARGO) bench -p deepfly-infer --bench cycle --locked
+	@echo "bench: see target/bench/{core,stereo,sim,synth,model,cycle}.md"
 
 clean:
 	$(CARGO) clean

@@ -94,7 +94,8 @@ impl Conv {
     /// The output is cut into bands of rows, run in parallel: each band's columns are built
     /// in a per-thread buffer small enough to stay in cache (none for 1x1 stride-1
     /// convolutions, whose columns are the input itself) and multiplied into the band's
-    /// columns of `out`, prefilled with bias (+ residual) so the GEMM adds onto them.
+    /// columns of `out`; bias, residual and ReLU follow in one pass while the band is in
+    /// cache.
     fn forward(
         &self,
         x: &[f32],
@@ -107,10 +108,15 @@ impl Conv {
         let n = oh * ow;
         let kk = self.c_in * self.k * self.k;
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
-        out.clear();
+        // Every value is written below: no need to clear what the last call left.
         out.resize(self.c_out * n, 0.0);
-        // ~16 K column values per band keeps a band's columns in L2; at least one row.
-        let rows = (16_384 / (kk * ow).max(1)).clamp(1, oh);
+        // ~64 K column values (256 KB) per band keeps a band's columns and outputs in L2
+        // while packing the weights (once per band) stays cheap; at least one row, and at
+        // least four bands per thread where the layer is big enough, for balance.
+        let threads = rayon::current_num_threads().max(1);
+        let rows = (65_536 / (kk * ow).max(1))
+            .min(oh.div_ceil(4 * threads))
+            .clamp(1, oh);
         let bands: Vec<(usize, usize)> = (0..oh)
             .step_by(rows)
             .map(|y| (y, (y + rows).min(oh)))
@@ -128,15 +134,6 @@ impl Conv {
                     out_ptr.get().add(n0),
                 )
             };
-            for (co, mut row) in c.rows_mut().into_iter().enumerate() {
-                match residual {
-                    Some(r) => row
-                        .iter_mut()
-                        .zip(&r[co * n + n0..co * n + n0 + len])
-                        .for_each(|(o, &s)| *o = s + self.b[co]),
-                    None => row.fill(self.b[co]),
-                }
-            }
             COLS.with_borrow_mut(|cols| {
                 let b = if direct {
                     ArrayView2::from_shape((kk, len).strides((n, 1)), &x[n0..])
@@ -155,17 +152,129 @@ impl Conv {
                     );
                     ArrayView2::from_shape((kk, len), &cols[..kk * len]).expect("columns sized")
                 };
-                general_mat_mul(1.0, &a, &b, 1.0, &mut c);
+                // β = 0: the GEMM writes the band without reading it.
+                general_mat_mul(1.0, &a, &b, 0.0, &mut c);
             });
-            if relu {
-                c.mapv_inplace(|v| v.max(0.0));
+            // Bias, residual and ReLU in one pass over the band while it is in cache.
+            let lo = if relu { 0.0 } else { f32::NEG_INFINITY };
+            for (co, mut row) in c.rows_mut().into_iter().enumerate() {
+                let row = row.as_slice_mut().expect("band rows are contiguous");
+                let bias = self.b[co];
+                match residual {
+                    Some(r) => row
+                        .iter_mut()
+                        .zip(&r[co * n + n0..co * n + n0 + len])
+                        .for_each(|(o, &s)| *o = max(*o + bias + s, lo)),
+                    None => row.iter_mut().for_each(|o| *o = max(*o + bias, lo)),
+                }
             }
         });
         (oh, ow)
     }
 }
 
+impl Conv {
+    /// The ResNet stem: this convolution, ReLU and a 3x3 stride-2 max pool (padding 1) in one
+    /// pass over bands of pooled rows, so that the full-resolution activations (64 × 184 ×
+    /// 320 values, 15 MB, at 640x368) are never written out: each band's convolution rows
+    /// are made in a per-thread buffer that stays in cache, and pooled from there.
+    /// `x` `[c_in, h, w]` → `out` `[c_out, h'', w'']`; returns `(h'', w'')`.
+    fn forward_relu_max_pool(
+        &self,
+        x: &[f32],
+        (h, w): (usize, usize),
+        out: &mut Vec<f32>,
+    ) -> (usize, usize) {
+        const K: usize = 3;
+        const S: usize = 2;
+        const P: usize = 1;
+        let (oh, ow) = self.out_size(h, w);
+        let (ph, pw) = ((oh + 2 * P - K) / S + 1, (ow + 2 * P - K) / S + 1);
+        let kk = self.c_in * self.k * self.k;
+        out.clear();
+        out.resize(self.c_out * ph * pw, 0.0);
+        // Four pooled rows (nine convolution rows) per band: ~0.7 MB of activations at
+        // 640x368 with 64 channels, within a 2 MB L2.
+        let rows = 4;
+        let bands: Vec<(usize, usize)> = (0..ph)
+            .step_by(rows)
+            .map(|q| (q, (q + rows).min(ph)))
+            .collect();
+        // The convolution rows a pooled row (or column) `o` covers, clipped to `n`.
+        let span = |o: usize, n: usize| ((o * S).saturating_sub(P), (o * S + K - P).min(n));
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        let a = ArrayView2::from_shape((self.c_out, kk), &self.w).expect("weights sized at load");
+        bands.par_iter().for_each(|&(q0, q1)| {
+            let (y0, y1) = (span(q0, oh).0, span(q1 - 1, oh).1);
+            let len = (y1 - y0) * ow;
+            STEM.with_borrow_mut(|conv| {
+                // Every value is written by the GEMM (β = 0).
+                conv.resize(self.c_out * len, 0.0);
+                let mut c = ArrayViewMut2::from_shape((self.c_out, len), &mut conv[..])
+                    .expect("sized above");
+                COLS.with_borrow_mut(|cols| {
+                    im2col(
+                        x,
+                        self.c_in,
+                        (h, w),
+                        self.k,
+                        self.stride,
+                        self.pad,
+                        (y0, y1),
+                        ow,
+                        cols,
+                    );
+                    let b = ArrayView2::from_shape((kk, len), &cols[..kk * len])
+                        .expect("columns sized");
+                    general_mat_mul(1.0, &a, &b, 0.0, &mut c);
+                });
+                // Bias and ReLU, then the pool: rows first (the max of up to three rows), then
+                // columns. Padding never wins: every window holds a real value, and after
+                // the ReLU every value is >= 0.
+                let mut vmax = vec![0f32; ow];
+                for co in 0..self.c_out {
+                    let plane = &mut conv[co * len..(co + 1) * len];
+                    let bias = self.b[co];
+                    plane.iter_mut().for_each(|v| *v = max(*v + bias, 0.0));
+                    for q in q0..q1 {
+                        let (r0, r1) = span(q, oh);
+                        vmax.copy_from_slice(&plane[(r0 - y0) * ow..(r0 - y0 + 1) * ow]);
+                        for r in r0 + 1..r1 {
+                            let src = &plane[(r - y0) * ow..(r - y0 + 1) * ow];
+                            vmax.iter_mut().zip(src).for_each(|(m, &v)| *m = max(*m, v));
+                        }
+                        // SAFETY: bands are disjoint ranges of pooled rows; row q of channel
+                        // co is written by this band alone, and `out` outlives the loop.
+                        let dst = unsafe {
+                            std::slice::from_raw_parts_mut(
+                                out_ptr.get().add((co * ph + q) * pw),
+                                pw,
+                            )
+                        };
+                        // Columns 2px − 1, 2px, 2px + 1; the first window is clipped at
+                        // the left, the last possibly at the right.
+                        dst[0] = max(vmax[0], vmax.get(1).copied().unwrap_or(0.0));
+                        // Windows 1 .. ow/2 lie wholly inside (2px + 1 <= ow − 1).
+                        let inner = (ow / 2).min(pw);
+                        for (px, d) in dst.iter_mut().enumerate().take(inner).skip(1) {
+                            let x = 2 * px;
+                            *d = max(max(vmax[x - 1], vmax[x]), vmax[x + 1]);
+                        }
+                        for (px, d) in dst.iter_mut().enumerate().skip(inner.max(1)) {
+                            let (a, b) = span(px, ow);
+                            *d = vmax[a..b].iter().copied().fold(0.0, max);
+                        }
+                    }
+                }
+            });
+        });
+        (ph, pw)
+    }
+}
+
 thread_local! {
+    /// Each thread's convolution rows of the stem's band ([`Conv::forward_relu_max_pool`]).
+    static STEM: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     /// Each thread's column buffer, kept across calls.
     static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
@@ -220,10 +329,15 @@ fn im2col(
                             dst[lo..hi].copy_from_slice(&src[lo + j - p..hi + j - p]);
                         }
                     } else {
-                        for (ox, d) in dst.iter_mut().enumerate() {
-                            let ix = (ox * s + j) as isize - p as isize;
-                            if ix >= 0 && ix < w as isize {
-                                *d = src[ix as usize];
+                        // Strided: the valid outputs are those with 0 <= ox·s + j − p < w;
+                        // a branch-free loop over that run.
+                        let lo = p.saturating_sub(j).div_ceil(s);
+                        let hi = ow.min((w + p).saturating_sub(j).div_ceil(s));
+                        if lo < hi {
+                            let first = lo * s + j - p;
+                            let src = &src[first..first + (hi - lo - 1) * s + 1];
+                            for (d, &v) in dst[lo..hi].iter_mut().zip(src.iter().step_by(s)) {
+                                *d = v;
                             }
                         }
                     }
@@ -231,6 +345,14 @@ fn im2col(
             }
         }
     }
+}
+
+/// The larger of two values without `f32::max`'s NaN handling, which keeps the compiler
+/// from using the plain max instruction (the maps are finite: the loader rejects NaN
+/// weights, and ReLU outputs are finite).
+#[inline(always)]
+fn max(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
 }
 
 /// Max pool, `k`x`k`, stride `s`, padding `p` (padding never wins, as -inf): separably,
@@ -258,7 +380,7 @@ fn max_pool(
                 let src = &plane[y * w..(y + 1) * w];
                 for ox in 0..ow {
                     let (a, b) = span(ox, w);
-                    rows[y * ow + ox] = src[a..b].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    rows[y * ow + ox] = src[a..b].iter().copied().fold(f32::NEG_INFINITY, max);
                 }
             }
             for oy in 0..oh {
@@ -267,7 +389,7 @@ fn max_pool(
                 dst.copy_from_slice(&rows[a * ow..(a + 1) * ow]);
                 for y in a + 1..b {
                     for (d, &v) in dst.iter_mut().zip(&rows[y * ow..(y + 1) * ow]) {
-                        *d = d.max(v);
+                        *d = max(*d, v);
                     }
                 }
             }
@@ -657,8 +779,7 @@ impl Network {
                 fc1,
                 fc2,
             } => {
-                let s = stem.forward(input, hw, b, None, true);
-                let mut s = max_pool(b, stem.c_out, s, 3, 2, 1, a);
+                let mut s = stem.forward_relu_max_pool(input, hw, a);
                 let mut ch = stem.c_out;
                 // `a` holds the block input; `b`, `c` the insides; `d` the shortcut.
                 for blk in blocks {
@@ -746,6 +867,94 @@ mod tests {
         neg.forward(&x, (3, 3), &mut out, Some(&res), true);
         assert_eq!(out[0], 18.0);
         assert_eq!(out[4], 0.0);
+    }
+
+    /// The fused stem (convolution, ReLU, 3x3/2 max pool in bands) equals the three steps
+    /// one after the other, on odd sizes where the bands and the borders do not line up.
+    #[test]
+    fn fused_stem_equals_conv_relu_pool() {
+        let mut seed = 7u32;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        let conv = Conv {
+            c_in: 2,
+            c_out: 5,
+            k: 7,
+            stride: 2,
+            pad: 3,
+            w: (0..5 * 2 * 49).map(|_| rnd()).collect(),
+            b: (0..5).map(|_| rnd()).collect(),
+        };
+        // Convolution outputs 23x31 (odd width) and 23x32 (even).
+        for ((h, w), (ph, pw)) in [((45, 61), (12, 16)), ((45, 63), (12, 16))] {
+            let x: Vec<f32> = (0..2 * h * w).map(|_| rnd()).collect();
+            let (mut full, mut pooled, mut fused) = (vec![], vec![], vec![]);
+            let s = conv.forward(&x, (h, w), &mut full, None, true);
+            let p = max_pool(&full, 5, s, 3, 2, 1, &mut pooled);
+            assert_eq!(conv.forward_relu_max_pool(&x, (h, w), &mut fused), p);
+            assert_eq!(p, (ph, pw));
+            assert_eq!(fused.len(), pooled.len());
+            for (a, b) in fused.iter().zip(&pooled) {
+                assert!((a - b).abs() < 1e-6, "{a} {b}");
+            }
+            assert!(fused.iter().any(|&v| v > 0.0));
+        }
+    }
+
+    /// im2col + GEMM equals the convolution's definition (six nested loops) for strided,
+    /// padded kernels, on odd sizes.
+    #[test]
+    fn convolution_equals_its_definition() {
+        let mut seed = 11u32;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        for (k, s, p) in [(3, 2, 1), (7, 2, 3), (3, 1, 1), (1, 2, 0)] {
+            let (c_in, c_out, h, w) = (3, 4, 13, 17);
+            let conv = Conv {
+                c_in,
+                c_out,
+                k,
+                stride: s,
+                pad: p,
+                w: (0..c_out * c_in * k * k).map(|_| rnd()).collect(),
+                b: (0..c_out).map(|_| rnd()).collect(),
+            };
+            let x: Vec<f32> = (0..c_in * h * w).map(|_| rnd()).collect();
+            let mut out = vec![];
+            let (oh, ow) = conv.forward(&x, (h, w), &mut out, None, false);
+            assert_eq!((oh, ow), ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1));
+            for co in 0..c_out {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut v = conv.b[co];
+                        for ci in 0..c_in {
+                            for i in 0..k {
+                                for j in 0..k {
+                                    let (iy, ix) = (
+                                        (oy * s + i) as isize - p as isize,
+                                        (ox * s + j) as isize - p as isize,
+                                    );
+                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w
+                                    {
+                                        v += conv.w[((co * c_in + ci) * k + i) * k + j]
+                                            * x[(ci * h + iy as usize) * w + ix as usize];
+                                    }
+                                }
+                            }
+                        }
+                        let got = out[(co * oh + oy) * ow + ox];
+                        assert!(
+                            (got - v).abs() < 1e-5,
+                            "k{k} s{s} p{p} at {co},{oy},{ox}: {got} vs {v}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     /// Pools by hand on a 4x4 ramp 0..16.
