@@ -204,9 +204,9 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
         flights.push(summary);
         Ok(())
     };
-    match source {
+    match &source {
         Source::Sim { envs, seed } => {
-            for env in &envs {
+            for env in envs {
                 for &lighting in &lightings {
                     for i in 0..a.flights {
                         for &planner in &a.planner {
@@ -229,32 +229,16 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
                 }
             }
         }
-        Source::Replay(dir) => {
+        Source::Replay(_) | Source::Files(_) => {
             for &planner in &a.planner {
-                let mut src = FilesSource::recording(&dir)?;
+                let (kind, mut src) = match &source {
+                    Source::Replay(dir) => ("replay", FilesSource::recording(dir)?),
+                    Source::Files(paths) => ("files", FilesSource::new(paths.clone())),
+                    Source::Sim { .. } => unreachable!("matched above"),
+                };
                 let mut link = PrintLink::stdout();
-                run_one(
-                    format!("replay-{}", planner.name()),
-                    planner,
-                    &mut src,
-                    &mut link,
-                    None,
-                    None,
-                )?;
-            }
-        }
-        Source::Files(paths) => {
-            for &planner in &a.planner {
-                let mut src = FilesSource::new(paths.clone());
-                let mut link = PrintLink::stdout();
-                run_one(
-                    format!("files-{}", planner.name()),
-                    planner,
-                    &mut src,
-                    &mut link,
-                    None,
-                    None,
-                )?;
+                let name = format!("{kind}-{}", planner.name());
+                run_one(name, planner, &mut src, &mut link, None, None)?;
             }
         }
     }

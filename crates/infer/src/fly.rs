@@ -380,49 +380,30 @@ pub fn fly(
             collided,
         }
     };
+    // Ends the flight: hover, land, and say why.
+    macro_rules! stop {
+        ($reason:expr, $collided:expr) => {
+            return end($reason, link, $collided, legs, cycles, observer)
+        };
+    }
     if let Err(e) = link.execute(&Command::Hover) {
-        return end(
-            format!("the vehicle does not answer: {e}"),
-            link,
-            false,
-            0,
-            0,
-            observer,
-        );
+        stop!(format!("the vehicle does not answer: {e}"), false);
     }
     loop {
         if legs >= cfg.legs {
-            return end(
-                format!("{legs} legs flown"),
-                link,
-                false,
-                legs,
-                cycles,
-                observer,
-            );
+            stop!(format!("{legs} legs flown"), false);
         }
         if cycles >= cfg.max_cycles {
-            return end(
+            stop!(
                 format!(
                     "{cycles} cycles (fly.max_cycles) without reaching {} legs",
                     cfg.legs
                 ),
-                link,
-                false,
-                legs,
-                cycles,
-                observer,
+                false
             );
         }
         if STOP.load(Ordering::SeqCst) {
-            return end(
-                "stopped (Ctrl-C)".into(),
-                link,
-                false,
-                legs,
-                cycles,
-                observer,
-            );
+            stop!("stopped (Ctrl-C)".into(), false);
         }
         cycles += 1;
         let mut rec = CycleRecord {
@@ -456,7 +437,7 @@ pub fn fly(
             Err(e) => {
                 rec.reason = Some(e.clone());
                 observer.cycle(&rec, None, None);
-                return end(e, link, false, legs, cycles, observer);
+                stop!(e, false);
             }
         };
         let odo_a = link.odometry();
@@ -471,21 +452,14 @@ pub fn fly(
             rec.command = Some(slide);
             rec.reason = Some(e.to_string());
             observer.cycle(&rec, None, None);
-            return end(
-                format!("during the sideways move: {e}"),
-                link,
-                collided,
-                legs,
-                cycles,
-                observer,
-            );
+            stop!(format!("during the sideways move: {e}"), collided);
         }
         let b = match grab(source) {
             Ok(f) => f,
             Err(e) => {
                 rec.reason = Some(e.clone());
                 observer.cycle(&rec, None, None);
-                return end(e, link, false, legs, cycles, observer);
+                stop!(e, false);
             }
         };
         rec.frames_s = [a.time_s, b.time_s];
@@ -512,14 +486,7 @@ pub fn fly(
                 Err(e) => {
                     rec.reason = Some(e.to_string());
                     observer.cycle(&rec, Some((&a.image, &b.image)), None);
-                    return end(
-                        format!("the cycle failed: {e}"),
-                        link,
-                        false,
-                        legs,
-                        cycles,
-                        observer,
-                    );
+                    stop!(format!("the cycle failed: {e}"), false);
                 }
             },
         };
@@ -540,13 +507,9 @@ pub fn fly(
                 });
                 observer.cycle(&rec, Some((&a.image, &b.image)), None);
                 if move_failures > cfg.move_retries {
-                    return end(
+                    stop!(
                         format!("the sideways move failed {move_failures} times in a row"),
-                        link,
-                        false,
-                        legs,
-                        cycles,
-                        observer,
+                        false
                     );
                 }
                 observer.event(&format!("{why}; trying the move again"));
@@ -587,14 +550,7 @@ pub fn fly(
                         };
                         rec.reason = Some(e.to_string());
                         observer.cycle(&rec, Some((&a.image, &b.image)), Some(&out));
-                        return end(
-                            format!("leg {}: {e}", legs + 1),
-                            link,
-                            collided,
-                            legs,
-                            cycles,
-                            observer,
-                        );
+                        stop!(format!("leg {}: {e}", legs + 1), collided);
                     }
                 }
             }
@@ -611,52 +567,24 @@ pub fn fly(
                 rec.command = Some(Command::Hover);
                 observer.cycle(&rec, Some((&a.image, &b.image)), Some(&out));
                 if let Err(e) = link.execute(&Command::Hover) {
-                    return end(
-                        format!("hovering: {e}"),
-                        link,
-                        false,
-                        legs,
-                        cycles,
-                        observer,
-                    );
+                    stop!(format!("hovering: {e}"), false);
                 }
                 stuck += 1;
                 if stuck > cfg.reacquire {
                     match cfg.when_stuck {
                         WhenStuck::Land => {
-                            return end(
-                                format!("{why}, {stuck} times"),
-                                link,
-                                false,
-                                legs,
-                                cycles,
-                                observer,
-                            );
+                            stop!(format!("{why}, {stuck} times"), false);
                         }
                         WhenStuck::Turn => {
                             if turned + cfg.turn_deg > 360.0 + 1e-9 {
-                                return end(
-                                    format!("no way out after turning {turned:.0}°"),
-                                    link,
-                                    false,
-                                    legs,
-                                    cycles,
-                                    observer,
-                                );
+                                stop!(format!("no way out after turning {turned:.0}°"), false);
                             }
                             let turn = Command::Turn {
                                 yaw_deg: cfg.turn_deg,
                             };
                             observer.event(&format!("{why}: turning {:.0}°", cfg.turn_deg));
                             if let Err(e) = link.execute(&turn) {
-                                return end(
-                                    format!("turning: {e}"),
-                                    link,
-                                    false,
-                                    legs,
-                                    cycles,
-                                    observer,
-                                );
+                                stop!(format!("turning: {e}"), false);
                             }
                             turned += cfg.turn_deg;
                             stuck = 0;

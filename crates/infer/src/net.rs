@@ -139,17 +139,7 @@ impl Conv {
                     ArrayView2::from_shape((kk, len).strides((n, 1)), &x[n0..])
                         .expect("the input holds c_in · h · w values")
                 } else {
-                    im2col(
-                        x,
-                        self.c_in,
-                        (h, w),
-                        self.k,
-                        self.stride,
-                        self.pad,
-                        (y0, y1),
-                        ow,
-                        cols,
-                    );
+                    self.columns(x, (h, w), (y0, y1), ow, cols);
                     ArrayView2::from_shape((kk, len), &cols[..kk * len]).expect("columns sized")
                 };
                 // β = 0: the GEMM writes the band without reading it.
@@ -174,6 +164,28 @@ impl Conv {
 }
 
 impl Conv {
+    /// This convolution's columns of `x` for output rows `y0..y1` ([`im2col`]).
+    fn columns(
+        &self,
+        x: &[f32],
+        hw: (usize, usize),
+        rows: (usize, usize),
+        ow: usize,
+        cols: &mut Vec<f32>,
+    ) {
+        im2col(
+            x,
+            self.c_in,
+            hw,
+            self.k,
+            self.stride,
+            self.pad,
+            rows,
+            ow,
+            cols,
+        );
+    }
+
     /// The ResNet stem: this convolution, ReLU and a 3x3 stride-2 max pool (padding 1) in one
     /// pass over bands of pooled rows, so that the full-resolution activations (64 × 184 ×
     /// 320 values, 15 MB, at 640x368) are never written out: each band's convolution rows
@@ -213,17 +225,7 @@ impl Conv {
                 let mut c = ArrayViewMut2::from_shape((self.c_out, len), &mut conv[..])
                     .expect("sized above");
                 COLS.with_borrow_mut(|cols| {
-                    im2col(
-                        x,
-                        self.c_in,
-                        (h, w),
-                        self.k,
-                        self.stride,
-                        self.pad,
-                        (y0, y1),
-                        ow,
-                        cols,
-                    );
+                    self.columns(x, (h, w), (y0, y1), ow, cols);
                     let b = ArrayView2::from_shape((kk, len), &cols[..kk * len])
                         .expect("columns sized");
                     general_mat_mul(1.0, &a, &b, 0.0, &mut c);

@@ -148,17 +148,6 @@ impl Observer for FlightLog {
     }
 }
 
-/// Medians of the stage timings over a flight's cycles.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
-pub struct TimingMedians {
-    pub rectify: f64,
-    pub stereo: f64,
-    pub normalise: f64,
-    pub network: f64,
-    pub decode: f64,
-    pub total: f64,
-}
-
 fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return f64::NAN;
@@ -193,7 +182,8 @@ pub struct FlightSummary {
     pub translation_failures: usize,
     pub network_failures: usize,
     pub no_space: usize,
-    pub timings_ms: TimingMedians,
+    /// Medians over the flight's cycles.
+    pub timings_ms: crate::pipeline::StageTimes,
     pub peak_rss_mb: Option<f64>,
 }
 
@@ -227,7 +217,7 @@ impl FlightSummary {
             translation_failures: count(Outcome::TranslationFailed),
             network_failures: count(Outcome::NetworkFailure),
             no_space: count(Outcome::NoSpace),
-            timings_ms: TimingMedians {
+            timings_ms: crate::pipeline::StageTimes {
                 rectify: m(|t| t.rectify),
                 stereo: m(|t| t.stereo),
                 normalise: m(|t| t.normalise),
@@ -387,8 +377,23 @@ pub fn trajectory(sim: &Sim, title: &str) -> Result<image::RgbImage> {
         let inside = |bx0: f32, by0: f32, bx1: f32, by1: f32| {
             (bx1 as f64) >= x0 && (bx0 as f64) <= x1 && (by1 as f64) >= y0 && (by0 as f64) <= y1
         };
-        let circle = |c: [f32; 2], r: f32| -> Vec<(f64, f64)> {
-            (0..24)
+        // A footprint disc (trunk, pole, pillar, crown) when it is in view.
+        let disc = |chart: &mut ChartContext<
+            '_,
+            BitMapBackend<'_>,
+            Cartesian2d<
+                plotters::coord::types::RangedCoordf64,
+                plotters::coord::types::RangedCoordf64,
+            >,
+        >,
+                    c: [f32; 2],
+                    r: f32,
+                    colour: RGBColor|
+         -> Result<()> {
+            if !inside(c[0] - r, c[1] - r, c[0] + r, c[1] + r) {
+                return Ok(());
+            }
+            let pts: Vec<(f64, f64)> = (0..24)
                 .map(|i| {
                     let a = i as f64 / 24.0 * std::f64::consts::TAU;
                     (
@@ -396,7 +401,11 @@ pub fn trajectory(sim: &Sim, title: &str) -> Result<image::RgbImage> {
                         c[1] as f64 + r as f64 * a.sin(),
                     )
                 })
-                .collect()
+                .collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(pts, colour.filled())))
+                .map_err(plot_err)?;
+            Ok(())
         };
         for o in &sim.world.objects {
             match o.shape {
@@ -418,36 +427,13 @@ pub fn trajectory(sim: &Sim, title: &str) -> Result<image::RgbImage> {
                     radius,
                     z0,
                     z1,
-                } => {
-                    if inside(
-                        centre[0] - radius,
-                        centre[1] - radius,
-                        centre[0] + radius,
-                        centre[1] + radius,
-                    ) {
-                        chart
-                            .draw_series(std::iter::once(Polygon::new(
-                                circle(centre, radius),
-                                colour(z0, z1).filled(),
-                            )))
-                            .map_err(plot_err)?;
-                    }
-                }
-                Shape::Sphere { centre, radius } => {
-                    if inside(
-                        centre[0] - radius,
-                        centre[1] - radius,
-                        centre[0] + radius,
-                        centre[1] + radius,
-                    ) {
-                        chart
-                            .draw_series(std::iter::once(Polygon::new(
-                                circle([centre[0], centre[1]], radius),
-                                colour(centre[2] - radius, centre[2] + radius).filled(),
-                            )))
-                            .map_err(plot_err)?;
-                    }
-                }
+                } => disc(&mut chart, centre, radius, colour(z0, z1))?,
+                Shape::Sphere { centre, radius } => disc(
+                    &mut chart,
+                    [centre[0], centre[1]],
+                    radius,
+                    colour(centre[2] - radius, centre[2] + radius),
+                )?,
             }
         }
         let path = RGBColor(31, 119, 180);

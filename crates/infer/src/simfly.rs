@@ -331,18 +331,14 @@ impl Oracle for SimHandle {
 mod tests {
     use super::*;
 
-    fn open() -> Sim {
-        Sim::new(Env::Open, 3, Lighting::Normal, Intrinsics::BEBOP1)
-    }
-
-    #[test]
-    fn a_leg_goes_where_it_is_told() {
-        let mut s = open();
-        // Clear the world so nothing is hit; ground only.
+    /// An open world holding only `objects` (and the ground), the vehicle at (0, 0, 1.5)
+    /// heading north.
+    fn world_of(objects: Vec<deepfly_sim::world::Object>) -> Sim {
+        let mut s = Sim::new(Env::Open, 3, Lighting::Normal, Intrinsics::BEBOP1);
         s.world = World::new(
             Env::Open,
             0,
-            Vec::new(),
+            objects,
             s.world.ground,
             None,
             s.world.sky,
@@ -351,6 +347,13 @@ mod tests {
             ([0.0, 0.0, 1.5], 0.0),
         );
         s.pose = Pose::new([0.0, 0.0, 1.5], 0.0);
+        s
+    }
+
+    #[test]
+    fn a_leg_goes_where_it_is_told() {
+        // Ground only: nothing to hit but it.
+        let mut s = world_of(Vec::new());
         // Heading north; 3 m forward and 4 m right = (4, 3) east/north, then turn 90° right.
         s.execute(&Command::Leg {
             forward_m: 3.0,
@@ -396,7 +399,6 @@ mod tests {
     fn a_wall_ahead_blocks_the_leg_and_the_oracle_knows() {
         use deepfly_sim::geom::Shape;
         use deepfly_sim::world::Object;
-        let mut s = open();
         let m = deepfly_sim::texture::Material::new(
             deepfly_sim::texture::Texture::Brick,
             0.4,
@@ -404,24 +406,13 @@ mod tests {
             0.7,
         );
         // A wall 3 m north of the start, 10 m wide.
-        s.world = World::new(
-            Env::Open,
-            0,
-            vec![Object {
-                shape: Shape::Cuboid {
-                    min: [-5.0, 3.0, 0.0],
-                    max: [5.0, 3.3, 4.0],
-                },
-                material: m,
-            }],
-            s.world.ground,
-            None,
-            s.world.sky,
-            s.world.sun,
-            s.world.ambient,
-            ([0.0, 0.0, 1.5], 0.0),
-        );
-        s.pose = Pose::new([0.0, 0.0, 1.5], 0.0);
+        let mut s = world_of(vec![Object {
+            shape: Shape::Cuboid {
+                min: [-5.0, 3.0, 0.0],
+                max: [5.0, 3.3, 4.0],
+            },
+            material: m,
+        }]);
         let ahead = Command::Leg {
             forward_m: 5.0,
             right_m: 0.0,
