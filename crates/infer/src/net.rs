@@ -479,6 +479,143 @@ struct Block {
     projection: Option<Conv>,
 }
 
+impl Conv {
+    /// `dst` (`[c_out, (y1 − y0)·ow]`, any row stride) = this convolution's weights × its
+    /// columns of `x` for output rows `y0..y1`, without bias (β = 0: `dst` is only written).
+    fn gemm_rows(
+        &self,
+        x: &[f32],
+        (h, w): (usize, usize),
+        (y0, y1): (usize, usize),
+        dst: &mut ArrayViewMut2<'_, f32>,
+        cols: &mut Vec<f32>,
+    ) {
+        let (_, ow) = self.out_size(h, w);
+        let kk = self.c_in * self.k * self.k;
+        let len = (y1 - y0) * ow;
+        let a = ArrayView2::from_shape((self.c_out, kk), &self.w).expect("weights sized at load");
+        if self.k == 1 && self.stride == 1 && self.pad == 0 {
+            let b = ArrayView2::from_shape((kk, len).strides((h * w, 1)), &x[y0 * ow..])
+                .expect("the input holds c_in · h · w values");
+            general_mat_mul(1.0, &a, &b, 0.0, dst);
+        } else {
+            self.columns(x, (h, w), (y0, y1), ow, cols);
+            let b = ArrayView2::from_shape((kk, len), &cols[..kk * len]).expect("columns sized");
+            general_mat_mul(1.0, &a, &b, 0.0, dst);
+        }
+    }
+}
+
+/// Per-thread intermediates of a fused bottleneck band: the reduced rows (with their halo),
+/// the 3x3 output, the projected shortcut.
+#[derive(Default)]
+struct BlockScratch {
+    reduced: Vec<f32>,
+    middle: Vec<f32>,
+    shortcut: Vec<f32>,
+}
+
+thread_local! {
+    static BLOCK: std::cell::RefCell<BlockScratch> = std::cell::RefCell::new(BlockScratch::default());
+}
+
+impl Block {
+    /// The whole bottleneck — reduce 1x1 (stride s) and ReLU, 3x3 and ReLU, expand 1x1, the
+    /// shortcut and ReLU — per band of output rows, in parallel: the two narrow intermediates (16–48
+    /// channels) live in per-thread buffers and never reach memory; only the block's input
+    /// (and shortcut) is read and its output written. The 3x3 needs one reduced row above
+    /// and below the band, recomputed by both neighbours.
+    /// `x` `[c_in, h, w]` → `out` `[c_out, h', w']`; returns `(h', w')`.
+    fn forward(&self, x: &[f32], (h, w): (usize, usize), out: &mut Vec<f32>) -> (usize, usize) {
+        let (oh, ow) = self.reduce.out_size(h, w);
+        let n = oh * ow;
+        let (wid, c_out) = (self.reduce.c_out, self.expand.c_out);
+        out.resize(c_out * n, 0.0);
+        // ~192 K values of 3x3 columns per band (0.75 MB, with the rest within a 2 MB L2),
+        // and at least four bands per thread.
+        let threads = rayon::current_num_threads().max(1);
+        let rows = (196_608 / (9 * wid * ow).max(1))
+            .min(oh.div_ceil(4 * threads))
+            .clamp(1, oh);
+        let bands: Vec<(usize, usize)> = (0..oh)
+            .step_by(rows)
+            .map(|y| (y, (y + rows).min(oh)))
+            .collect();
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        bands.par_iter().for_each(|&(y0, y1)| {
+            let (r0, r1) = (y0.saturating_sub(1), (y1 + 1).min(oh));
+            let (len, rlen) = ((y1 - y0) * ow, (r1 - r0) * ow);
+            BLOCK.with_borrow_mut(|sc| {
+                COLS.with_borrow_mut(|cols| {
+                    // Reduce the band's rows and their halo, + bias, ReLU.
+                    sc.reduced.resize(wid * rlen, 0.0);
+                    let mut r =
+                        ArrayViewMut2::from_shape((wid, rlen), &mut sc.reduced[..]).expect("sized");
+                    self.reduce.gemm_rows(x, (h, w), (r0, r1), &mut r, cols);
+                    for (co, row) in sc.reduced.chunks_mut(rlen).enumerate() {
+                        let b = self.reduce.b[co];
+                        row.iter_mut().for_each(|v| *v = max(*v + b, 0.0));
+                    }
+                    // The 3x3 over the reduced rows (an image whose top row is r0: its
+                    // padding falls where the map's does), + bias, ReLU.
+                    sc.middle.resize(wid * len, 0.0);
+                    let mut m =
+                        ArrayViewMut2::from_shape((wid, len), &mut sc.middle[..]).expect("sized");
+                    self.conv.gemm_rows(
+                        &sc.reduced,
+                        (r1 - r0, ow),
+                        (y0 - r0, y1 - r0),
+                        &mut m,
+                        cols,
+                    );
+                    for (co, row) in sc.middle.chunks_mut(len).enumerate() {
+                        let b = self.conv.b[co];
+                        row.iter_mut().for_each(|v| *v = max(*v + b, 0.0));
+                    }
+                    // The shortcut of the band's rows.
+                    if let Some(p) = &self.projection {
+                        sc.shortcut.resize(c_out * len, 0.0);
+                        let mut s = ArrayViewMut2::from_shape((c_out, len), &mut sc.shortcut[..])
+                            .expect("sized");
+                        p.gemm_rows(x, (h, w), (y0, y1), &mut s, cols);
+                    }
+                    // Expand into the band's columns of `out`, + bias + shortcut, ReLU.
+                    // SAFETY: bands are disjoint ranges of output rows, so columns
+                    // y0·ow .. y1·ow of every channel row are written by this band alone;
+                    // `out` holds c_out · n values and outlives the parallel loop.
+                    let mut o = unsafe {
+                        ArrayViewMut2::from_shape_ptr(
+                            (c_out, len).strides((n, 1)),
+                            out_ptr.get().add(y0 * ow),
+                        )
+                    };
+                    let mid = ArrayView2::from_shape((wid, len), &sc.middle[..]).expect("sized");
+                    let a = ArrayView2::from_shape((c_out, wid), &self.expand.w)
+                        .expect("weights sized at load");
+                    general_mat_mul(1.0, &a, &mid, 0.0, &mut o);
+                    for (co, mut row) in o.rows_mut().into_iter().enumerate() {
+                        let row = row.as_slice_mut().expect("band rows are contiguous");
+                        let b = self.expand.b[co];
+                        let short: &[f32] = match &self.projection {
+                            Some(p) => {
+                                let pb = p.b[co];
+                                let s = &mut sc.shortcut[co * len..(co + 1) * len];
+                                s.iter_mut().for_each(|v| *v += pb);
+                                s
+                            }
+                            None => &x[co * n + y0 * ow..co * n + y1 * ow],
+                        };
+                        row.iter_mut()
+                            .zip(short)
+                            .for_each(|(v, &s)| *v = max(*v + b + s, 0.0));
+                    }
+                });
+            });
+        });
+        (oh, ow)
+    }
+}
+
 #[derive(Debug, Clone)]
 enum Layers {
     ResNet {
@@ -502,8 +639,6 @@ enum Layers {
 struct Scratch {
     a: Vec<f32>,
     b: Vec<f32>,
-    c: Vec<f32>,
-    d: Vec<f32>,
 }
 
 /// A loaded network, ready to run.
@@ -772,7 +907,7 @@ impl Network {
             });
         }
         let hw = (spec.height, spec.width);
-        let Scratch { a, b, c, d } = &mut self.scratch;
+        let Scratch { a, b } = &mut self.scratch;
         Ok(match &self.layers {
             Layers::ResNet {
                 stem,
@@ -783,18 +918,9 @@ impl Network {
             } => {
                 let mut s = stem.forward_relu_max_pool(input, hw, a);
                 let mut ch = stem.c_out;
-                // `a` holds the block input; `b`, `c` the insides; `d` the shortcut.
+                // `a` holds the block input, `b` its output.
                 for blk in blocks {
-                    let r = blk.reduce.forward(a, s, b, None, true);
-                    let r2 = blk.conv.forward(b, r, c, None, true);
-                    let shortcut: &[f32] = match &blk.projection {
-                        Some(p) => {
-                            p.forward(a, s, d, None, false);
-                            d
-                        }
-                        None => a,
-                    };
-                    s = blk.expand.forward(c, r2, b, Some(shortcut), true);
+                    s = blk.forward(a, s, b);
                     std::mem::swap(a, b);
                     ch = blk.expand.c_out;
                 }
@@ -956,6 +1082,56 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The fused bottleneck (bands with a halo) equals its four convolutions run one after
+    /// the other over whole maps: identity shortcut at stride 1, projection at stride 2, on
+    /// sizes where bands and borders do not line up.
+    #[test]
+    fn fused_block_equals_its_layers() {
+        let mut seed = 3u32;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        let mut conv = |c_in: usize, c_out: usize, k: usize, stride: usize| Conv {
+            c_in,
+            c_out,
+            k,
+            stride,
+            pad: k / 2,
+            w: (0..c_out * c_in * k * k).map(|_| rnd()).collect(),
+            b: (0..c_out).map(|_| rnd() * 0.2).collect(),
+        };
+        for (c, wid, out, stride) in [(8, 4, 8, 1), (6, 4, 10, 2)] {
+            let blk = Block {
+                reduce: conv(c, wid, 1, stride),
+                conv: conv(wid, wid, 3, 1),
+                expand: conv(wid, out, 1, 1),
+                projection: (stride != 1 || c != out).then(|| conv(c, out, 1, stride)),
+            };
+            let (h, w) = (37, 23);
+            let x: Vec<f32> = (0..c * h * w)
+                .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+                .collect();
+            let (mut r, mut m, mut p, mut want, mut got) = (vec![], vec![], vec![], vec![], vec![]);
+            let s = blk.reduce.forward(&x, (h, w), &mut r, None, true);
+            blk.conv.forward(&r, s, &mut m, None, true);
+            let short: &[f32] = match &blk.projection {
+                Some(pr) => {
+                    pr.forward(&x, (h, w), &mut p, None, false);
+                    &p
+                }
+                None => &x,
+            };
+            let s2 = blk.expand.forward(&m, s, &mut want, Some(short), true);
+            assert_eq!(blk.forward(&x, (h, w), &mut got), s2);
+            assert_eq!(got.len(), want.len());
+            for (a, b) in got.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-5, "stride {stride}: {a} vs {b}");
+            }
+            assert!(got.iter().any(|&v| v > 0.0) && got.contains(&0.0));
         }
     }
 

@@ -114,11 +114,6 @@ fn main() {
             sync(net.forward(x1.clone()));
             bf.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        for _ in 0..forwards {
-            let t = Instant::now();
-            let _ = lean.forward(&x1_values).expect("lean forward");
-            lf.push(t.elapsed().as_secs_f64() * 1e3);
-        }
         for _ in 0..steps {
             let t = Instant::now();
             train_net = step(train_net);
@@ -152,6 +147,15 @@ fn main() {
                 String::from_utf8_lossy(&o.stderr)
             ),
             Err(e) => eprintln!("PyTorch peer not run: {e}"),
+        }
+        // dfinfer's lean runtime last in the round, when Burn's and PyTorch's worker threads
+        // are idle: one untimed pass, as the others had their warm-up.
+        eprintln!("round {}/{rounds}: lean", round + 1);
+        let _ = lean.forward(&x1_values).expect("lean forward");
+        for _ in 0..forwards {
+            let t = Instant::now();
+            let _ = lean.forward(&x1_values).expect("lean forward");
+            lf.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
     let (bf, bs, tf, ts, lf) = (median(bf), median(bs), median(tf), median(ts), median(lf));
