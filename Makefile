@@ -53,7 +53,7 @@ model:
 	cp $(MODEL_RUN)/curves.png models/demo-curves.png
 
 bench:
-	python3 -c "import numpy" 2>/dev/null || python3 -m pip install --quiet numpy
+	python3 -c "import numpy, safetensors" 2>/dev/null || python3 -m pip install --quiet numpy safetensors
 	python3 -c "import cv2" 2>/dev/null || python3 -m pip install --quiet opencv-python-headless
 	$(CARGO) bench -p deepfly-core --bench core --locked
 	$(CARGO) build --release -p deepfly-infer --bin dfinfer --locked

@@ -1,6 +1,6 @@
 """Peer for deepfly-train's model bench: the paper's 51-layer ResNet (§4.1) in PyTorch CPU.
 
-usage: model_torch.py FORWARDS STEPS [THREADS]
+usage: model_torch.py FORWARDS STEPS [THREADS [WEIGHTS.safetensors INPUT.f32]]
 
 The same network as crates/train/src/model.rs (ResNetConfig defaults): conv 7x7/2 (no bias)
 + BN + ReLU, max pool 3x3/2 pad 1, bottlenecks 3-4-6-3 with widths 16/24/32/48 and outputs
@@ -9,6 +9,11 @@ fc 12. Times FORWARDS forward passes at batch 1 (eval mode, no grad) and STEPS t
 at batch 6 (Caffe's Euclidean loss, SGD momentum 0.9, weight decay 1e-4) on 640x368 inputs,
 after one warm-up each, with THREADS threads (default 2), and prints one JSON line: every
 time in ms and the trainable parameter count (the Rust bench checks it equals its own).
+
+With WEIGHTS (an export of `dftrain export` / deepfly-train's `export_net`) and INPUT (a
+640x368 map as little-endian float32, row-major), the timed network carries those weights
+and the line also holds its outputs on INPUT, for the bench to cross-check against dfinfer's
+lean runtime.
 """
 import json
 import sys
@@ -69,6 +74,34 @@ class ResNet51(nn.Module):
         return self.fc2(torch.relu(self.fc1(self._features(x))))
 
 
+def load_exported(net, path):
+    """Copies deepfly's exported tensors into `net`: `X.conv.weight` -> `X.0.weight`,
+    `X.bn.{gamma,beta,running_mean,running_var}` -> `X.1.{weight,bias,running_*}`, and the
+    Linear weights transposed (Burn stores them [in, out])."""
+    from safetensors.numpy import load_file
+
+    tensors = load_file(path)
+    state = net.state_dict()
+    renamed = {}
+    for name, value in tensors.items():
+        t = torch.from_numpy(value.copy())
+        key = (name.replace(".conv.weight", ".0.weight")
+               .replace(".bn.gamma", ".1.weight").replace(".bn.beta", ".1.bias")
+               .replace(".bn.running_mean", ".1.running_mean")
+               .replace(".bn.running_var", ".1.running_var"))
+        if key.startswith("fc") and key.endswith(".weight"):
+            t = t.t().contiguous()
+        if key not in state:
+            raise SystemExit(f"{path}: tensor {name} has no place in the PyTorch network")
+        if tuple(state[key].shape) != tuple(t.shape):
+            raise SystemExit(f"{path}: {name} is {tuple(t.shape)}, PyTorch wants {tuple(state[key].shape)}")
+        renamed[key] = t
+    missing = [k for k in state if k not in renamed and not k.endswith("num_batches_tracked")]
+    if missing:
+        raise SystemExit(f"{path}: no tensor for {missing[:3]}")
+    net.load_state_dict(renamed, strict=False)
+
+
 def main():
     forwards, steps = int(sys.argv[1]), int(sys.argv[2])
     threads = int(sys.argv[3]) if len(sys.argv) > 3 else 2
@@ -76,11 +109,19 @@ def main():
     torch.manual_seed(0)
     net = ResNet51()
     params = sum(p.numel() for p in net.parameters() if p.requires_grad)
+    outputs = None
+    x1 = torch.rand(1, 1, 368, 640)
+    if len(sys.argv) > 5:
+        import numpy as np
+
+        load_exported(net, sys.argv[4])
+        x1 = torch.from_numpy(np.fromfile(sys.argv[5], dtype="<f4").reshape(1, 1, 368, 640))
 
     net.eval()
-    x1 = torch.rand(1, 1, 368, 640)
     fwd = []
     with torch.no_grad():
+        if len(sys.argv) > 5:
+            outputs = net(x1)[0].tolist()
         net(x1)
         for _ in range(forwards):
             t0 = time.perf_counter()
@@ -106,7 +147,7 @@ def main():
         st.append((time.perf_counter() - t0) * 1e3)
     print(json.dumps({
         "torch": torch.__version__, "threads": threads, "parameters": params,
-        "forward_ms": fwd, "step_ms": st,
+        "forward_ms": fwd, "step_ms": st, "outputs": outputs,
     }))
 
 

@@ -102,6 +102,10 @@ fn main() {
         .map(|(a, b)| (a - b).abs() / (1.0 + a.abs()))
         .fold(0f32, f32::max);
     let mut lf = vec![];
+    // The same input for PyTorch (little-endian f32), which runs the same exported weights.
+    let input_file = tmp.path().join("input.f32");
+    let bytes: Vec<u8> = x1_values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    std::fs::write(&input_file, bytes).expect("writing the input");
 
     let script =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/model_torch.py");
@@ -125,6 +129,8 @@ fn main() {
         let out = std::process::Command::new("python3")
             .arg(&script)
             .args([forwards.to_string(), steps.to_string(), "2".into()])
+            .arg(&weights)
+            .arg(&input_file)
             .output();
         match out {
             Ok(o) if o.status.success() => {
@@ -159,6 +165,26 @@ fn main() {
         }
     }
     let (bf, bs, tf, ts, lf) = (median(bf), median(bs), median(tf), median(ts), median(lf));
+    // PyTorch on the exported weights against the lean runtime (relative to 1 + |PyTorch's|).
+    let torch_parity = torch.as_ref().and_then(|v| {
+        let t: Vec<f64> = v["outputs"]
+            .as_array()?
+            .iter()
+            .filter_map(|x| x.as_f64())
+            .collect();
+        (t.len() == lean_out.len()).then(|| {
+            t.iter()
+                .zip(&lean_out)
+                .map(|(t, l)| (t - *l as f64).abs() / (1.0 + t.abs()))
+                .fold(0f64, f64::max)
+        })
+    });
+    if let Some(d) = torch_parity {
+        assert!(
+            d < 1e-4,
+            "PyTorch on the exported weights differs from the lean runtime by {d:e}"
+        );
+    }
     let torch_params = torch.as_ref().and_then(|v| v["parameters"].as_u64());
     if let Some(p) = torch_params {
         assert_eq!(
@@ -187,6 +213,7 @@ fn main() {
         "lean": {
             "forward_batch1_ms": lf,
             "max_relative_difference_to_burn": parity,
+            "max_relative_difference_to_pytorch": torch_parity,
         },
         "ratio_forward": ratio(bf, tf),
         "ratio_lean_forward": ratio(lf, tf),
@@ -215,7 +242,8 @@ fn main() {
          | training step, batch 6 (ms) | {} | {} | {} |\n\
          | training images/s | {} | {} | |\n\n\
          dfinfer's lean runtime (no Burn; batch norm folded, im2col + GEMM), same weights: \
-         forward, batch 1 {} ms, {} of PyTorch's (largest difference to Burn's outputs, relative to 1 + |Burn's|, {parity:.1e}).\n\n\
+         forward, batch 1 {} ms, {} of PyTorch's (largest difference to Burn's outputs, relative to 1 + |Burn's|, {parity:.1e}; \
+         to PyTorch's on the same exported weights, {tp}).\n\n\
          Targets: training step within 1.5x of PyTorch; lean forward at most 0.3x PyTorch's.\n",
         f(bf),
         f(tf),
@@ -229,6 +257,7 @@ fn main() {
         r(ratio(lf, tf)),
         n_f = forwards * rounds,
         n_s = steps * rounds,
+        tp = torch_parity.map_or("not run".to_string(), |d| format!("{d:.1e}")),
         tv = torch
             .as_ref()
             .map_or("(not run)".to_string(), |v| v["torch"].to_string()),
