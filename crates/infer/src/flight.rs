@@ -41,6 +41,9 @@ pub struct FlyArgs {
     /// Simulator: flights per environment and lighting (seeds SEED, SEED+1, ...).
     #[arg(long, default_value_t = 1)]
     pub flights: u64,
+    /// Simulator: the first world's seed (overrides the one in --source sim:ENV:SEED).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Simulator lighting, comma-separated: normal, dark, overexposed, backlit.
     #[arg(long, value_delimiter = ',', default_value = "normal")]
     pub lighting: Vec<String>,
@@ -206,6 +209,7 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
     };
     match &source {
         Source::Sim { envs, seed } => {
+            let seed = a.seed.unwrap_or(*seed);
             for env in envs {
                 for &lighting in &lightings {
                     for i in 0..a.flights {

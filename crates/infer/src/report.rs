@@ -277,6 +277,42 @@ pub fn markdown(flights: &[FlightSummary]) -> String {
             f.end
         );
     }
+    s += "\n## Per environment and lighting\n\n| environment | lighting | planner | flights | legs | distance m | collisions | decisions | success | (1) | (2) |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
+    let mut groups: Vec<(String, String, &str)> = flights
+        .iter()
+        .map(|f| {
+            (
+                f.env.clone().unwrap_or_else(|| f.source.clone()),
+                f.lighting.clone().unwrap_or_else(|| "–".into()),
+                f.planner.as_str(),
+            )
+        })
+        .collect();
+    groups.dedup();
+    groups.sort();
+    groups.dedup();
+    for (env, light, planner) in groups {
+        let fs: Vec<_> = flights
+            .iter()
+            .filter(|f| {
+                f.env.clone().unwrap_or_else(|| f.source.clone()) == env
+                    && f.lighting.clone().unwrap_or_else(|| "–".into()) == light
+                    && f.planner == planner
+            })
+            .collect();
+        let sum = |g: fn(&FlightSummary) -> usize| fs.iter().map(|f| g(f)).sum::<usize>();
+        let dist: f64 = fs.iter().filter_map(|f| f.distance_m).sum();
+        s += &format!(
+            "| {env} | {light} | {planner} | {} | {} | {dist:.1} | {} | {} | {} | {} | {} |\n",
+            fs.len(),
+            sum(|f| f.legs),
+            sum(|f| f.collided as usize),
+            sum(|f| f.decisions),
+            sum(|f| f.successes),
+            sum(|f| f.failures_1),
+            sum(|f| f.failures_2)
+        );
+    }
     s += "\n## Table 1 layout\n\n| environment | planner | decisions | successful | failure (1) | failure (2) | collisions |\n|---|---|---|---|---|---|---|\n";
     let mut keys: Vec<(&str, &str)> = flights
         .iter()
