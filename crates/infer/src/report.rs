@@ -55,6 +55,13 @@ impl FlightLog {
         let jsonl =
             std::fs::File::create(&p).with_context(|| format!("creating {}", p.display()))?;
         if let Some(r) = record {
+            // A recording is data someone will label: never write over an earlier one.
+            if std::fs::read_dir(r).is_ok_and(|mut d| d.next().is_some()) {
+                anyhow::bail!(
+                    "{} already holds a recording; record into another folder",
+                    r.display()
+                );
+            }
             std::fs::create_dir_all(r).with_context(|| format!("creating {}", r.display()))?;
         }
         Ok(Self {

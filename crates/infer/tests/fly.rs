@@ -126,6 +126,32 @@ fn a_simulated_flight_and_its_replay() {
             .all(|c| c["command"] != "slide" || c["right_m"] == -0.25)
     );
     assert_eq!(commands.last().unwrap()["command"], "land");
+
+    // Recording into the same folder again would overwrite it: refused, the frames kept.
+    let before = std::fs::read(rec.join("open-normal-5/cycle-0001/a.png")).unwrap();
+    let o = dfinfer(&[
+        "fly",
+        "--source",
+        "sim:open:5",
+        "--planner",
+        "labeller",
+        "--legs",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+        "--record",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("already holds a recording"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        std::fs::read(rec.join("open-normal-5/cycle-0001/a.png")).unwrap(),
+        before
+    );
 }
 
 #[test]
