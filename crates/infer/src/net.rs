@@ -309,7 +309,7 @@ fn im2col(
     cols: &mut Vec<f32>,
 ) {
     let n = (y1 - y0) * ow;
-    cols.clear();
+    // Every value is written below, padding as explicit zeros: no clearing pass.
     cols.resize(c_in * k * k * n, 0.0);
     for c in 0..c_in {
         let plane = &x[c * h * w..(c + 1) * h * w];
@@ -318,23 +318,28 @@ fn im2col(
                 let row = &mut cols[((c * k + i) * k + j) * n..][..n];
                 for oy in y0..y1 {
                     let iy = (oy * s + i) as isize - p as isize;
+                    let dst = &mut row[(oy - y0) * ow..][..ow];
                     if iy < 0 || iy >= h as isize {
+                        dst.fill(0.0);
                         continue;
                     }
                     let src = &plane[iy as usize * w..][..w];
-                    let dst = &mut row[(oy - y0) * ow..][..ow];
                     if s == 1 {
                         // Contiguous: the valid run of the row, shifted by j − p.
-                        let lo = p.saturating_sub(j);
-                        let hi = ow.min((w + p).saturating_sub(j));
+                        let lo = p.saturating_sub(j).min(ow);
+                        let hi = ow.min((w + p).saturating_sub(j)).max(lo);
+                        dst[..lo].fill(0.0);
+                        dst[hi..].fill(0.0);
                         if lo < hi {
                             dst[lo..hi].copy_from_slice(&src[lo + j - p..hi + j - p]);
                         }
                     } else {
                         // Strided: the valid outputs are those with 0 <= ox·s + j − p < w;
                         // a branch-free loop over that run.
-                        let lo = p.saturating_sub(j).div_ceil(s);
-                        let hi = ow.min((w + p).saturating_sub(j).div_ceil(s));
+                        let lo = p.saturating_sub(j).div_ceil(s).min(ow);
+                        let hi = ow.min((w + p).saturating_sub(j).div_ceil(s)).max(lo);
+                        dst[..lo].fill(0.0);
+                        dst[hi..].fill(0.0);
                         if lo < hi {
                             let first = lo * s + j - p;
                             let src = &src[first..first + (hi - lo - 1) * s + 1];
