@@ -499,7 +499,8 @@ pub fn fly(
                 move_failures += 1;
                 rec.outcome = Outcome::TranslationFailed;
                 rec.reason = Some(why.clone());
-                rec.verdict = Some(Verdict {
+                // A failed move is failure (1) whatever the truth (judged flights only).
+                rec.verdict = oracle.is_some().then_some(Verdict {
                     success: false,
                     failure: Some(1),
                     leg_clear: None,
