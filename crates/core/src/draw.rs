@@ -42,6 +42,23 @@ pub fn text_width(text: &str, scale: u32) -> u32 {
 /// One map as RGB with its boxes (slot colours, 2 px), slot numbers and the waypoint circle,
 /// scaled by `scale`.
 pub fn overlay(map: &GrayImage, boxes: &[NavBox], frame: FrameSize, scale: f32) -> RgbImage {
+    let mut rgb = overlay_boxes(map, boxes, scale);
+    if let Waypoint::Target { pixel, .. } = choose_waypoint(boxes, frame) {
+        waypoint_marker(&mut rgb, pixel, scale);
+    }
+    rgb
+}
+
+/// A strip along the bottom edge with one line of text: what a vehicle did with the map.
+pub fn caption(img: &mut RgbImage, text: &str, colour: Rgb<u8>) {
+    let h = 20.min(img.height());
+    let y = (img.height() - h) as i32;
+    draw_filled_rect_mut(img, Rect::at(0, y).of_size(img.width(), h), Rgb([0, 0, 0]));
+    draw_text(img, 4, y + 2, 2, colour, text);
+}
+
+/// [`overlay`] without the waypoint (for a map whose boxes are not flown to).
+pub fn overlay_boxes(map: &GrayImage, boxes: &[NavBox], scale: f32) -> RgbImage {
     let (w, h) = (
         ((map.width() as f32) * scale).round() as u32,
         ((map.height() as f32) * scale).round() as u32,
@@ -73,9 +90,6 @@ pub fn overlay(map: &GrayImage, boxes: &[NavBox], frame: FrameSize, scale: f32) 
             c,
         );
         draw_text(&mut rgb, x0 + 2, y0 + 2, 2, Rgb([255, 255, 255]), &label);
-    }
-    if let Waypoint::Target { pixel, .. } = choose_waypoint(boxes, frame) {
-        waypoint_marker(&mut rgb, pixel, scale);
     }
     rgb
 }

@@ -169,7 +169,7 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
         let mut p = Pipeline::new(net, planner, camera, SgmConfig::default())?;
         let dir = a.out.join(&name);
         let record = a.record.as_ref().map(|r| r.join(&name));
-        let mut log = FlightLog::create(&dir, record.as_deref(), &format!("[{name}] "))?;
+        let mut log = FlightLog::create(&dir, record.as_deref(), &format!("[{name}] "), camera)?;
         log.event(&format!(
             "flying: source {}, link {}, planner {}",
             src.describe(),

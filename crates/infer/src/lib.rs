@@ -206,7 +206,7 @@ fn predict(
         .with_context(|| format!("the network on {}", map_path.display()))?;
     let k = camera.scaled_to(step.frame);
     if let Some(o) = overlay {
-        write_overlay(o, &map, &step)?;
+        write_overlay(o, &map, &step, &camera)?;
     }
     if json {
         let mut j = step.json(&k);
@@ -234,13 +234,8 @@ pub(crate) fn camera(path: Option<&Path>) -> Result<Intrinsics> {
     })
 }
 
-fn write_overlay(out: &Path, map: &image::GrayImage, d: &Decision) -> Result<()> {
-    let mut img = deepfly_core::draw::overlay(map, &d.boxes, d.frame, 1.0);
-    if d.boxes.is_empty()
-        && let Some(aim) = d.aim
-    {
-        deepfly_core::draw::waypoint_marker(&mut img, aim.pixel, 1.0);
-    }
+fn write_overlay(out: &Path, map: &image::GrayImage, d: &Decision, k: &Intrinsics) -> Result<()> {
+    let img = report::overlay(map, d, k);
     let mut png = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
     write_atomic(out, &png).with_context(|| format!("writing {}", out.display()))
@@ -297,7 +292,7 @@ fn cycle(pair: &Pair, model: &Path, overlay: Option<&Path>, json: bool) -> Resul
     let step = &out.decision;
     let k = camera.scaled_to(step.frame);
     if let Some(o) = overlay {
-        write_overlay(o, &out.map, step)?;
+        write_overlay(o, &out.map, step, &camera)?;
     }
     let t = out.times;
     let total = load_ms + t.total;

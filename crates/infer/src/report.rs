@@ -3,10 +3,11 @@
 //! top-down trajectory PNG, and the summary in the layout of the paper's Table 1.
 
 use crate::fly::{CycleRecord, FlightEnd, Observer, Outcome};
-use crate::pipeline::CycleOutput;
+use crate::pipeline::{CycleOutput, Decision};
 use crate::simfly::{PathPoint, Sim};
 use anyhow::{Context, Result};
 use deepfly_core::atomic::write_atomic;
+use deepfly_core::waypoint::Intrinsics;
 use image::GrayImage;
 use plotters::prelude::*;
 use serde::Serialize;
@@ -23,15 +24,34 @@ fn write_png(path: &Path, img: image::DynamicImage) -> Result<()> {
     write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
 }
 
-/// The map with the decision drawn on it.
-pub fn overlay(out: &CycleOutput) -> image::RgbImage {
-    let d = &out.decision;
-    let mut img = deepfly_core::draw::overlay(&out.map, &d.boxes, d.frame, 1.0);
-    if d.boxes.is_empty()
-        && let Some(aim) = d.aim
-    {
-        deepfly_core::draw::waypoint_marker(&mut img, aim.pixel, 1.0);
-    }
+/// The map with the decision drawn on it: the boxes, the waypoint where the vehicle flies,
+/// and a caption saying what it does (`k`: intrinsics for the bearing).
+pub fn overlay(map: &GrayImage, d: &Decision, k: &Intrinsics) -> image::RgbImage {
+    use deepfly_core::draw;
+    let mut img = draw::overlay_boxes(map, &d.boxes, 1.0);
+    let (text, colour) = match (d.order, d.go()) {
+        (Err(_), _) => (
+            "network failure (out of order): hover".to_string(),
+            image::Rgb([255, 80, 80]),
+        ),
+        (Ok(()), None) => (
+            "no navigable space: hover".to_string(),
+            image::Rgb([255, 200, 0]),
+        ),
+        (Ok(()), Some(aim)) => {
+            draw::waypoint_marker(&mut img, aim.pixel, 1.0);
+            let b = k.scaled_to(d.frame).bearing(aim.pixel);
+            (
+                format!(
+                    "go: yaw {:+.1} deg, pitch {:+.1} deg",
+                    b.yaw_rad.to_degrees(),
+                    b.pitch_rad.to_degrees()
+                ),
+                image::Rgb([120, 255, 120]),
+            )
+        }
+    };
+    draw::caption(&mut img, &text, colour);
     img
 }
 
@@ -45,11 +65,17 @@ pub struct FlightLog {
     /// First write error (the flight goes on; the summary reports it).
     pub error: Option<String>,
     prefix: String,
+    intrinsics: Intrinsics,
 }
 
 impl FlightLog {
     /// Logs into `dir` (created); `record`: also keep the frames per cycle there.
-    pub fn create(dir: &Path, record: Option<&Path>, prefix: &str) -> Result<Self> {
+    pub fn create(
+        dir: &Path,
+        record: Option<&Path>,
+        prefix: &str,
+        intrinsics: Intrinsics,
+    ) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let p = dir.join("cycles.jsonl");
         let jsonl =
@@ -72,6 +98,7 @@ impl FlightLog {
             events: Vec::new(),
             error: None,
             prefix: prefix.into(),
+            intrinsics,
         })
     }
 
@@ -84,7 +111,7 @@ impl FlightLog {
         let line = serde_json::to_string(rec).expect("records serialise");
         writeln!(self.jsonl, "{line}").context("writing cycles.jsonl")?;
         self.jsonl.flush().context("writing cycles.jsonl")?;
-        let ov = out.map(overlay);
+        let ov = out.map(|o| overlay(&o.map, &o.decision, &self.intrinsics));
         if let Some(ov) = &ov {
             write_png(
                 &self.dir.join(format!("overlay-{:04}.png", rec.cycle)),
