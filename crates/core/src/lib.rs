@@ -10,6 +10,7 @@
 //! - [`config`]: TOML config files with precise errors;
 //! - [`atomic`]: atomic writes;
 //! - [`draw`]: maps with boxes and waypoints as pictures;
+//! - [`progress`]: progress of long jobs (a bar on a terminal, plain lines otherwise);
 //! - [`model`]: the exported-model contract (architecture, sidecar) between dftrain and dfinfer;
 //! - [`shared`]: the workplace's shared data, for tests and benchmarks.
 
@@ -22,6 +23,7 @@ pub mod dataset;
 pub mod disparity;
 pub mod draw;
 pub mod model;
+pub mod progress;
 pub mod shared;
 pub mod target;
 pub mod waypoint;

@@ -117,19 +117,14 @@ pub fn run(a: &DepthArgs) -> Result<()> {
     let mut rejected = 0;
     // Matched errors per bin, in centimetres, for the medians.
     let mut hist = vec![vec![0u64; 100_000]; 3];
+    let progress = deepfly_core::progress::Progress::new(a.count, "manoeuvres");
     for i in 0..a.count {
         let s = scene(&cfg, seed, i, 0)?;
-        eprintln!(
-            "depth-eval {}/{}: {} (baseline {:.3} m)",
-            i + 1,
-            a.count,
-            s.env,
-            s.motion.baseline_m
-        );
+        progress.inc();
         let r = match rectify(&s.a.image, &s.b.image, &k, &RectifyConfig::default()) {
             Ok(r) => r,
             Err(e) => {
-                eprintln!("  rejected: {e}");
+                progress.line(&format!("manoeuvre {} ({}): rejected: {e}", i + 1, s.env));
                 rejected += 1;
                 continue;
             }
@@ -161,6 +156,7 @@ pub fn run(a: &DepthArgs) -> Result<()> {
             }
         }
     }
+    progress.finish();
     let bins: Vec<BinError> = (0..3)
         .map(|b| {
             let n = counts[b][0].max(1) as f64;

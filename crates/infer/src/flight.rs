@@ -153,6 +153,14 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
     let _ =
         ctrlc::set_handler(|| crate::fly::STOP.store(true, std::sync::atomic::Ordering::SeqCst));
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let total = match &source {
+        Source::Sim { envs, .. } => envs.len() * lightings.len() * a.flights as usize,
+        _ => 1,
+    } * a.planner.len();
+    let progress = std::sync::Arc::new(deepfly_core::progress::Progress::new(
+        total as u64,
+        "flights",
+    ));
     let mut flights = Vec::new();
     let mut run_one = |name: String,
                        planner: Planner,
@@ -169,7 +177,14 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
         let mut p = Pipeline::new(net, planner, camera, SgmConfig::default())?;
         let dir = a.out.join(&name);
         let record = a.record.as_ref().map(|r| r.join(&name));
-        let mut log = FlightLog::create(&dir, record.as_deref(), &format!("[{name}] "), camera)?;
+        let mut log = FlightLog::create(
+            &dir,
+            record.as_deref(),
+            &format!("[{name}] "),
+            camera,
+            progress.clone(),
+        )?;
+        progress.set_message(&name);
         log.event(&format!(
             "flying: source {}, link {}, planner {}",
             src.describe(),
@@ -200,10 +215,11 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
         .expect("summaries serialise");
         let p = dir.join("summary.json");
         write_atomic(&p, &j).with_context(|| format!("writing {}", p.display()))?;
-        eprintln!(
+        progress.line(&format!(
             "[{name}] {} legs, {} cycles, {}; {} of {} decisions right",
             end.legs, end.cycles, end.reason, summary.successes, summary.decisions
-        );
+        ));
+        progress.inc();
         flights.push(summary);
         Ok(())
     };
@@ -252,6 +268,7 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
     let p = a.out.join("summary.md");
     write_atomic(&p, markdown(&flights).as_bytes())
         .with_context(|| format!("writing {}", p.display()))?;
+    progress.finish();
     eprintln!("summary: {}", p.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -66,6 +66,7 @@ pub struct FlightLog {
     pub error: Option<String>,
     prefix: String,
     intrinsics: Intrinsics,
+    progress: std::sync::Arc<deepfly_core::progress::Progress>,
 }
 
 impl FlightLog {
@@ -75,6 +76,7 @@ impl FlightLog {
         record: Option<&Path>,
         prefix: &str,
         intrinsics: Intrinsics,
+        progress: std::sync::Arc<deepfly_core::progress::Progress>,
     ) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let p = dir.join("cycles.jsonl");
@@ -99,6 +101,7 @@ impl FlightLog {
             error: None,
             prefix: prefix.into(),
             intrinsics,
+            progress,
         })
     }
 
@@ -149,7 +152,8 @@ impl Observer for FlightLog {
         if let Err(e) = self.save(rec, frames, out)
             && self.error.is_none()
         {
-            eprintln!("{}warning: {e:#}", self.prefix);
+            self.progress
+                .line(&format!("{}warning: {e:#}", self.prefix));
             self.error = Some(format!("{e:#}"));
         }
         let what = match (rec.outcome, rec.command) {
@@ -172,12 +176,13 @@ impl Observer for FlightLog {
             Some(v) => format!(" ✗ failure ({})", v.failure.unwrap_or(0)),
             None => String::new(),
         };
-        eprintln!("{}cycle {}: {what}{t}{v}", self.prefix, rec.cycle);
+        self.progress
+            .line(&format!("{}cycle {}: {what}{t}{v}", self.prefix, rec.cycle));
         self.records.push(rec.clone());
     }
 
     fn event(&mut self, text: &str) {
-        eprintln!("{}{text}", self.prefix);
+        self.progress.line(&format!("{}{text}", self.prefix));
         self.events.push(text.into());
     }
 }

@@ -1,7 +1,6 @@
 //! `dftrain data ...`.
 
 use crate::cli::DataCommand;
-use crate::progress::Progress;
 use anyhow::{Context, Result, bail};
 use deepfly_core::atomic::write_atomic;
 use deepfly_core::augment::Augmentation;
@@ -11,6 +10,7 @@ use deepfly_core::dataset::{
     CheckLevel, Dataset, DatasetWriter, Label, Manifest, Provenance, Severity,
 };
 use deepfly_core::disparity::percentile;
+use deepfly_core::progress::Progress;
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;

@@ -2,7 +2,6 @@
 
 use crate::eval::{EvalStats, evaluate};
 use crate::model::Net;
-use crate::progress::Progress;
 use crate::train::{
     Batch, BuildNet, Head, TrainConfig, batch_ids, describe, devices, load_batch, loss, optimiser,
 };
@@ -12,6 +11,7 @@ use burn::optim::{GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::prelude::Device;
 use deepfly_core::atomic::write_atomic;
 use deepfly_core::dataset::Dataset;
+use deepfly_core::progress::Progress;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -8,7 +8,6 @@ pub mod export;
 pub mod fit;
 pub mod model;
 pub mod plot;
-pub mod progress;
 pub mod synth;
 pub mod train;
 

@@ -14,11 +14,11 @@
 //! written last, and a re-run with the same settings skips every sample that has it. The
 //! manifest is written when all are done.
 
-use crate::progress::Progress;
 use anyhow::{Context, Result, bail};
 use deepfly_core::FrameSize;
 use deepfly_core::dataset::{DatasetWriter, Label, LabelState, Provenance};
 use deepfly_core::disparity::{NormaliseConfig, normalise};
+use deepfly_core::progress::Progress;
 use deepfly_sim::synth::{SynthConfig, rectified_depth, scene};
 use deepfly_sim::{Env, auto_label_depth};
 use deepfly_stereo::rectify::RectifyConfig;

@@ -47,6 +47,21 @@ impl Progress {
         }
     }
 
+    /// A line of text: above the bar on a terminal, on stderr otherwise.
+    pub fn line(&self, text: &str) {
+        match &self.bar {
+            Some(b) => b.println(text),
+            None => eprintln!("{text}"),
+        }
+    }
+
+    /// What the bar says it is doing (the current item's name, say).
+    pub fn set_message(&self, what: &str) {
+        if let Some(b) = &self.bar {
+            b.set_message(what.to_string());
+        }
+    }
+
     pub fn finish(&self) {
         if let Some(b) = &self.bar {
             b.finish_and_clear();
