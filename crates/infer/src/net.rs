@@ -111,16 +111,8 @@ impl Conv {
         // Every value is written below: no need to clear what the last call left.
         out.resize(self.c_out * n, 0.0);
         // ~64 K column values (256 KB) per band keeps a band's columns and outputs in L2
-        // while packing the weights (once per band) stays cheap; at least one row, and at
-        // least four bands per thread where the layer is big enough, for balance.
-        let threads = rayon::current_num_threads().max(1);
-        let rows = (65_536 / (kk * ow).max(1))
-            .min(oh.div_ceil(4 * threads))
-            .clamp(1, oh);
-        let bands: Vec<(usize, usize)> = (0..oh)
-            .step_by(rows)
-            .map(|y| (y, (y + rows).min(oh)))
-            .collect();
+        // while packing the weights (once per band) stays cheap.
+        let bands = row_bands(oh, 65_536 / (kk * ow).max(1));
         let out_ptr = SendPtr(out.as_mut_ptr());
         let a = ArrayView2::from_shape((self.c_out, kk), &self.w).expect("weights sized at load");
         bands.par_iter().for_each(|&(y0, y1)| {
@@ -272,6 +264,17 @@ impl Conv {
         });
         (ph, pw)
     }
+}
+
+/// `0..oh` cut into bands of about `rows` rows: at least one row, and at least four bands per
+/// thread where there are rows enough, for balance.
+fn row_bands(oh: usize, rows: usize) -> Vec<(usize, usize)> {
+    let threads = rayon::current_num_threads().max(1);
+    let rows = rows.min(oh.div_ceil(4 * threads)).clamp(1, oh.max(1));
+    (0..oh)
+        .step_by(rows)
+        .map(|y| (y, (y + rows).min(oh)))
+        .collect()
 }
 
 thread_local! {
@@ -536,16 +539,8 @@ impl Block {
         let n = oh * ow;
         let (wid, c_out) = (self.reduce.c_out, self.expand.c_out);
         out.resize(c_out * n, 0.0);
-        // ~192 K values of 3x3 columns per band (0.75 MB, with the rest within a 2 MB L2),
-        // and at least four bands per thread.
-        let threads = rayon::current_num_threads().max(1);
-        let rows = (196_608 / (9 * wid * ow).max(1))
-            .min(oh.div_ceil(4 * threads))
-            .clamp(1, oh);
-        let bands: Vec<(usize, usize)> = (0..oh)
-            .step_by(rows)
-            .map(|y| (y, (y + rows).min(oh)))
-            .collect();
+        // ~192 K values of 3x3 columns per band (0.75 MB, with the rest within a 2 MB L2).
+        let bands = row_bands(oh, 196_608 / (9 * wid * ow).max(1));
         let out_ptr = SendPtr(out.as_mut_ptr());
         bands.par_iter().for_each(|&(y0, y1)| {
             let (r0, r1) = (y0.saturating_sub(1), (y1 + 1).min(oh));
