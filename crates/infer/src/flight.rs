@@ -230,6 +230,10 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
                 for &lighting in &lightings {
                     for i in 0..a.flights {
                         for &planner in &a.planner {
+                            // After Ctrl-C: no more flights (the summary keeps the ones flown).
+                            if crate::fly::STOP.load(std::sync::atomic::Ordering::SeqCst) {
+                                break;
+                            }
                             let s = seed + i;
                             let mut sim = Sim::new(*env, s, lighting, camera);
                             sim.manoeuvre = file.manoeuvre;
@@ -251,6 +255,9 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
         }
         Source::Replay(_) | Source::Files(_) => {
             for &planner in &a.planner {
+                if crate::fly::STOP.load(std::sync::atomic::Ordering::SeqCst) {
+                    break;
+                }
                 let (kind, mut src) = match &source {
                     Source::Replay(dir) => ("replay", FilesSource::recording(dir)?),
                     Source::Files(paths) => ("files", FilesSource::new(paths.clone())),
