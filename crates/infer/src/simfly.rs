@@ -433,4 +433,86 @@ mod tests {
         let c = s.collision.unwrap();
         assert!((c[1] - 2.85).abs() < 1e-9, "{c:?}");
     }
+    /// Walled in: a 4 m square room of brick (walls 2 m away, every view a near wall). The
+    /// labeller finds no navigable space; with `reacquire` 1 the vehicle hovers twice, turns
+    /// 60°, and after six turns (a full circle) lands: 14 cycles, no leg, no collision.
+    #[test]
+    fn walled_in_the_vehicle_turns_a_full_circle_then_lands() {
+        use crate::fly::{FlyConfig, Observer, fly};
+        use crate::pipeline::{Pipeline, Planner};
+        use deepfly_sim::geom::Shape;
+        use deepfly_sim::texture::{Material, Texture};
+        use deepfly_sim::world::Object;
+        let brick = Material::new(Texture::Brick, 0.45, 1.0, 0.9);
+        let wall = |min: [f32; 3], max: [f32; 3]| Object {
+            shape: Shape::Cuboid { min, max },
+            material: brick,
+        };
+        let mut sim = world_of(vec![
+            wall([-2.3, -2.3, 0.0], [2.3, -2.0, 4.0]),
+            wall([-2.3, 2.0, 0.0], [2.3, 2.3, 4.0]),
+            wall([-2.3, -2.3, 0.0], [-2.0, 2.3, 4.0]),
+            wall([2.0, -2.3, 0.0], [2.3, 2.3, 4.0]),
+        ]);
+        // An exact slide (no drift, wobble or gust): this checks the loop's logic, not the
+        // rectifier.
+        sim.manoeuvre = ManoeuvreConfig {
+            baseline_sd_m: 0.0,
+            forward_sd_m: 0.0,
+            vertical_sd_m: 0.0,
+            roll_sd_deg: 0.0,
+            pitch_sd_deg: 0.0,
+            yaw_sd_deg: 0.0,
+            gust_probability: 0.0,
+            ..ManoeuvreConfig::default()
+        };
+        let h = SimHandle::new(sim);
+        let (mut src, mut veh, mut judge) = (h.clone(), h.clone(), h.clone());
+        let mut p = Pipeline::new(
+            None,
+            Planner::Labeller,
+            Intrinsics::BEBOP1,
+            Default::default(),
+        )
+        .unwrap();
+        struct Outcomes(Vec<crate::fly::Outcome>);
+        impl Observer for Outcomes {
+            fn cycle(
+                &mut self,
+                r: &crate::fly::CycleRecord,
+                _: Option<(&GrayImage, &GrayImage)>,
+                _: Option<&CycleOutput>,
+            ) {
+                self.0.push(r.outcome);
+            }
+            fn event(&mut self, _: &str) {}
+        }
+        let mut obs = Outcomes(Vec::new());
+        let cfg = FlyConfig::default();
+        let end = fly(&cfg, &mut p, &mut src, &mut veh, Some(&mut judge), &mut obs);
+        assert_eq!(end.legs, 0);
+        assert!(!end.collided);
+        assert!(end.reason.contains("after turning 360"), "{}", end.reason);
+        // Fourteen cycles without space (a failed move, retried, would not count towards a
+        // turn; flat walls are hard for the motion estimate, so allow for one).
+        use crate::fly::Outcome;
+        let no_space = obs.0.iter().filter(|o| **o == Outcome::NoSpace).count();
+        assert_eq!(no_space, 14, "{:?}", obs.0);
+        assert!(
+            obs.0
+                .iter()
+                .all(|o| matches!(o, Outcome::NoSpace | Outcome::TranslationFailed)),
+            "{:?}",
+            obs.0
+        );
+        let s = h.0.borrow();
+        assert_eq!(s.path.iter().filter(|p| p.kind == "turn").count(), 6);
+        assert!(s.landed);
+        // Six turns of 60°: facing north again.
+        assert!(
+            (s.pose.yaw - std::f64::consts::TAU).abs() < 1e-9,
+            "{}",
+            s.pose.yaw
+        );
+    }
 }
