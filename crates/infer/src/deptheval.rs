@@ -159,14 +159,23 @@ pub fn run(a: &DepthArgs) -> Result<()> {
     progress.finish();
     let bins: Vec<BinError> = (0..3)
         .map(|b| {
-            let n = counts[b][0].max(1) as f64;
+            // No pixels (every pair rejected, say): no number rather than a zero.
+            let n = if counts[b][0] == 0 {
+                f64::NAN
+            } else {
+                counts[b][0] as f64
+            };
             BinError {
                 range_m: BINS[b],
                 pixels: counts[b][0],
                 mean_error_m: sums[b][0] / n,
                 mean_error_commanded_m: sums[b][1] / n,
                 median_error_m: median_cm(&hist[b]) / 100.0,
-                mean_error_dense_m: sums[b][2] / counts[b][1].max(1) as f64,
+                mean_error_dense_m: if counts[b][1] == 0 {
+                    f64::NAN
+                } else {
+                    sums[b][2] / counts[b][1] as f64
+                },
                 dense_pixels: counts[b][1],
             }
         })
@@ -226,17 +235,22 @@ pub fn markdown(r: &DepthReport) -> String {
             r.bins.iter().map(f).collect::<Vec<_>>().join(" | ")
         )
     };
-    s += &row("mean error, m (odometry baseline)", &|b| {
-        format!("{:.3}", b.mean_error_m)
-    });
+    let m = |v: f64| {
+        if v.is_finite() {
+            format!("{v:.3}")
+        } else {
+            "–".into()
+        }
+    };
+    s += &row("mean error, m (odometry baseline)", &|b| m(b.mean_error_m));
     s += &row("median error, m (odometry baseline)", &|b| {
-        format!("{:.3}", b.median_error_m)
+        m(b.median_error_m)
     });
     s += &row("mean error, m (commanded 25 cm)", &|b| {
-        format!("{:.3}", b.mean_error_commanded_m)
+        m(b.mean_error_commanded_m)
     });
     s += &row("mean error, m (dense map, filled pixels too)", &|b| {
-        format!("{:.3}", b.mean_error_dense_m)
+        m(b.mean_error_dense_m)
     });
     s += &row("matched pixels", &|b| b.pixels.to_string());
     s += &format!(
