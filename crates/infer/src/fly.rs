@@ -481,6 +481,15 @@ pub fn fly(
         let out = match move_failed {
             Some(why) => Err(why),
             None => match pipeline.run(&a.image, &b.image, false) {
+                // The images say which way the camera went: the other way is a failed move
+                // (a gust, a wrong sign somewhere), whatever the map would look like.
+                Ok(o) if o.estimate.is_some_and(|e| e.second_is_left != cfg.leftward) => {
+                    Err(format!(
+                        "the images show a move to the {}, the command was to the {}",
+                        if cfg.leftward { "right" } else { "left" },
+                        if cfg.leftward { "left" } else { "right" }
+                    ))
+                }
                 Ok(o) => Ok(o),
                 Err(CycleError::Translation(e)) => Err(format!("translation failed: {e}")),
                 Err(e) => {
@@ -819,6 +828,77 @@ mod tests {
         assert_eq!(end.legs, 0);
         assert_eq!(end.final_command, Some(Command::Land));
         assert!(end.reason.contains("failed 3 times"), "{}", end.reason);
+    }
+
+    /// Frames of a move to the right while the loop commands the paper's move to the left:
+    /// the images give it away, the move counts as failed (retried, then land).
+    #[test]
+    fn a_move_the_wrong_way_is_a_failed_move() {
+        use deepfly_sim::{Camera, Env, Lighting, Pose, World, render};
+        let world = World::generate(Env::Forest, 3);
+        let k = deepfly_core::waypoint::Intrinsics::BEBOP1;
+        let (p, yaw) = world.start;
+        let shot = |dx: f64| {
+            let pose = Pose::new([p[0] + dx, p[1], p[2]], yaw);
+            render(
+                &world,
+                &Camera {
+                    intrinsics: k,
+                    pose,
+                },
+                Lighting::Normal,
+                1,
+            )
+            .image
+        };
+        // Heading north (yaw 0): +x is to the right.
+        assert_eq!(yaw, 0.0);
+        let (a, b) = (shot(0.0), shot(0.25));
+        let mut src = Script {
+            frames: [a, b].iter().cycle().take(6).cloned().collect(),
+            next: 0,
+        };
+        let (mut tape, mut obs) = (Tape::default(), Quiet::default());
+        let mut p = Pipeline::new(
+            None,
+            crate::pipeline::Planner::Labeller,
+            k,
+            Default::default(),
+        )
+        .unwrap();
+        let end = fly(
+            &FlyConfig::default(),
+            &mut p,
+            &mut src,
+            &mut tape,
+            None,
+            &mut obs,
+        );
+        assert_eq!(obs.0, vec![Outcome::TranslationFailed; 3]);
+        assert!(
+            obs.1[0].contains("the images show a move to the right, the command was to the left"),
+            "{:?}",
+            obs.1
+        );
+        assert_eq!(end.final_command, Some(Command::Land));
+        // The same frames for a loop that slides right: a good move, decided on.
+        let mut src = Script {
+            frames: vec![shot(0.0), shot(0.25)],
+            next: 0,
+        };
+        let cfg = FlyConfig {
+            leftward: false,
+            legs: 1,
+            ..FlyConfig::default()
+        };
+        let mut obs = Quiet::default();
+        fly(&cfg, &mut p, &mut src, &mut Tape::default(), None, &mut obs);
+        assert_ne!(
+            obs.0.first(),
+            Some(&Outcome::TranslationFailed),
+            "{:?}",
+            obs.1
+        );
     }
 
     #[test]
