@@ -73,19 +73,8 @@ pub struct DepthReport {
 }
 
 pub fn run(a: &DepthArgs) -> Result<()> {
-    let spec = a
-        .source
-        .strip_prefix("sim:")
-        .with_context(|| format!("--source {}: expected sim:ENV[:SEED]", a.source))?;
-    let (envs, seed) = match spec.rsplit_once(':') {
-        Some((e, s)) => (
-            e,
-            s.parse::<u64>()
-                .with_context(|| format!("--source {}: seed {s:?} is not a number", a.source))?,
-        ),
-        None => (spec, 1),
-    };
-    let envs = Env::parse_list(envs).with_context(|| format!("--source {}", a.source))?;
+    let (envs, seed) = crate::flight::parse_sim(&a.source)
+        .with_context(|| format!("--source {}: expected sim:ENV[:SEED]", a.source))??;
     let lighting: Lighting = a
         .lighting
         .parse()

@@ -74,8 +74,11 @@ enum Source {
     Files(Vec<PathBuf>),
 }
 
-fn parse_source(s: &str) -> Result<Source> {
-    if let Some(rest) = s.strip_prefix("sim:") {
+/// `sim:ENV[,ENV...][:SEED]` (seed 1 when not given): the environments and the seed; `None`
+/// when `s` is not a simulator source.
+pub fn parse_sim(s: &str) -> Option<Result<(Vec<Env>, u64)>> {
+    let rest = s.strip_prefix("sim:")?;
+    let parse = || -> Result<(Vec<Env>, u64)> {
         let (envs, seed) = match rest.rsplit_once(':') {
             Some((e, seed)) => (
                 e,
@@ -84,10 +87,18 @@ fn parse_source(s: &str) -> Result<Source> {
             ),
             None => (rest, 1),
         };
-        return Ok(Source::Sim {
-            envs: Env::parse_list(envs).with_context(|| format!("--source {s}"))?,
+        Ok((
+            Env::parse_list(envs).with_context(|| format!("--source {s}"))?,
             seed,
-        });
+        ))
+    };
+    Some(parse())
+}
+
+fn parse_source(s: &str) -> Result<Source> {
+    if let Some(sim) = parse_sim(s) {
+        let (envs, seed) = sim?;
+        return Ok(Source::Sim { envs, seed });
     }
     if let Some(d) = s.strip_prefix("replay:") {
         return Ok(Source::Replay(PathBuf::from(d)));

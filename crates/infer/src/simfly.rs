@@ -102,12 +102,21 @@ impl Sim {
         (to, false)
     }
 
-    /// Where a leg ends and the heading after it.
-    fn leg_target(&self, forward: f64, right: f64, up: f64, yaw_deg: f64) -> ([f64; 3], f64) {
+    /// Where a leg ends and the heading after it; `None` for any other command.
+    fn leg_target(&self, cmd: &Command) -> Option<([f64; 3], f64)> {
+        let Command::Leg {
+            forward_m,
+            right_m,
+            up_m,
+            yaw_deg,
+        } = *cmd
+        else {
+            return None;
+        };
         let level = Pose::new(self.pose.position, self.pose.yaw);
         let (f, r, u) = level.axes();
-        let p = level.position() + f * forward + r * right + u * up;
-        (p.into(), self.pose.yaw + yaw_deg.to_radians())
+        let p = level.position() + f * forward_m + r * right_m + u * up_m;
+        Some((p.into(), self.pose.yaw + yaw_deg.to_radians()))
     }
 
     fn moved(&mut self, from: [f64; 3], to: [f64; 3]) {
@@ -174,14 +183,9 @@ impl Sim {
                 });
                 Ok(())
             }
-            Command::Leg {
-                forward_m,
-                right_m,
-                up_m,
-                yaw_deg,
-            } => {
+            Command::Leg { .. } => {
                 self.wobble = None;
-                let (to, yaw) = self.leg_target(forward_m, right_m, up_m, yaw_deg);
+                let (to, yaw) = self.leg_target(cmd).expect("a leg");
                 let from = self.pose.position;
                 let (stop, hit) = self.sweep(from, to);
                 self.moved(from, stop);
@@ -258,18 +262,8 @@ impl Sim {
     }
 
     fn leg_clear(&self, cmd: &Command) -> Option<bool> {
-        match *cmd {
-            Command::Leg {
-                forward_m,
-                right_m,
-                up_m,
-                yaw_deg,
-            } => {
-                let (to, _) = self.leg_target(forward_m, right_m, up_m, yaw_deg);
-                Some(!self.sweep(self.pose.position, to).1)
-            }
-            _ => None,
-        }
+        self.leg_target(cmd)
+            .map(|(to, _)| !self.sweep(self.pose.position, to).1)
     }
 
     /// Exact position and heading, and the height above the surface below (as an
@@ -456,16 +450,7 @@ mod tests {
         ]);
         // An exact slide (no drift, wobble or gust): this checks the loop's logic, not the
         // rectifier.
-        sim.manoeuvre = ManoeuvreConfig {
-            baseline_sd_m: 0.0,
-            forward_sd_m: 0.0,
-            vertical_sd_m: 0.0,
-            roll_sd_deg: 0.0,
-            pitch_sd_deg: 0.0,
-            yaw_sd_deg: 0.0,
-            gust_probability: 0.0,
-            ..ManoeuvreConfig::default()
-        };
+        sim.manoeuvre = ManoeuvreConfig::exact();
         let h = SimHandle::new(sim);
         let (mut src, mut veh, mut judge) = (h.clone(), h.clone(), h.clone());
         let mut p = Pipeline::new(

@@ -52,6 +52,21 @@ impl Default for ManoeuvreConfig {
 }
 
 impl ManoeuvreConfig {
+    /// A slide of exactly `baseline_m`: no spread, drift, wobble or gust (for tests of what
+    /// comes after the manoeuvre).
+    pub fn exact() -> Self {
+        Self {
+            baseline_sd_m: 0.0,
+            forward_sd_m: 0.0,
+            vertical_sd_m: 0.0,
+            roll_sd_deg: 0.0,
+            pitch_sd_deg: 0.0,
+            yaw_sd_deg: 0.0,
+            gust_probability: 0.0,
+            ..Self::default()
+        }
+    }
+
     /// Checks the values a config file may have got wrong; names the key.
     pub fn validate(&self) -> Result<(), String> {
         let nonneg = [
@@ -150,16 +165,7 @@ mod tests {
 
     #[test]
     fn exact_manoeuvre_is_a_pure_slide() {
-        let cfg = ManoeuvreConfig {
-            baseline_sd_m: 0.0,
-            forward_sd_m: 0.0,
-            vertical_sd_m: 0.0,
-            roll_sd_deg: 0.0,
-            pitch_sd_deg: 0.0,
-            yaw_sd_deg: 0.0,
-            gust_probability: 0.0,
-            ..ManoeuvreConfig::default()
-        };
+        let cfg = ManoeuvreConfig::exact();
         // Heading east: a slide to the left is towards +y (north).
         let a = Pose::new([1.0, 2.0, 1.5], std::f64::consts::FRAC_PI_2);
         let (b, m) = manoeuvre(&a, &cfg, &mut rng(1));
