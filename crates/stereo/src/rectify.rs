@@ -34,6 +34,10 @@ use serde::{Deserialize, Serialize};
 pub struct RectifyConfig {
     /// FAST-9 threshold (grey levels).
     pub fast_threshold: u8,
+    /// Cells with no corner at `fast_threshold` take their strongest corner at this lower
+    /// threshold (ORB-SLAM's iniThFAST/minThFAST, 20/7): dim and backlit frames have little
+    /// contrast where the obstacles are.
+    pub fast_min_threshold: u8,
     /// One corner (the strongest) per cell of this many pixels.
     pub grid_cell: u32,
     /// Largest Hamming distance (of 256 bits) for a match.
@@ -44,8 +48,11 @@ pub struct RectifyConfig {
     pub max_row_shift: f32,
     /// Search window for matches: columns, as a fraction of the width.
     pub max_col_shift: f32,
-    /// RANSAC iterations.
+    /// Most RANSAC iterations.
     pub ransac_iterations: usize,
+    /// RANSAC stops once an all-inlier sample has been drawn with this probability, given the
+    /// best inlier share so far (Hartley & Zisserman, §4.7.1).
+    pub ransac_confidence: f64,
     /// RANSAC inlier threshold: Sampson distance, pixels.
     pub inlier_px: f64,
     /// Fewest inliers accepted.
@@ -66,12 +73,14 @@ impl Default for RectifyConfig {
     fn default() -> Self {
         Self {
             fast_threshold: 20,
+            fast_min_threshold: 7,
             grid_cell: 10,
             max_hamming: 70,
             ratio: 0.85,
             max_row_shift: 0.12,
             max_col_shift: 0.4,
             ransac_iterations: 1000,
+            ransac_confidence: 0.999,
             inlier_px: 1.0,
             min_inliers: 30,
             min_inlier_ratio: 0.3,
@@ -166,14 +175,20 @@ fn test_pairs(seed: u64) -> Vec<TestPair> {
         .collect()
 }
 
-/// The strongest FAST-9 corner per grid cell, away from the BRIEF patch border.
+/// The strongest FAST-9 corner per grid cell, away from the BRIEF patch border; a cell with no
+/// corner at `fast_threshold` takes its strongest at `fast_min_threshold`.
 fn features(img: &GrayImage, cfg: &RectifyConfig) -> Vec<Point<u32>> {
     let (w, h) = img.dimensions();
     let margin = 17;
     let cell = cfg.grid_cell.max(4);
     let (gw, gh) = (w.div_ceil(cell) as usize, h.div_ceil(cell) as usize);
     let mut best: Vec<Option<(f32, Point<u32>)>> = vec![None; gw * gh];
-    for c in imageproc::corners::corners_fast9(img, cfg.fast_threshold) {
+    // A corner's FAST score is the largest threshold at which it is still a corner, so the
+    // strongest corner of a cell at the lower threshold is its strongest at `fast_threshold`
+    // whenever it has one there: one pass serves both (faster, measured, than a pass at the
+    // high threshold and another over the empty cells).
+    let threshold = cfg.fast_min_threshold.min(cfg.fast_threshold);
+    for c in imageproc::corners::corners_fast9(img, threshold) {
         if c.x < margin || c.y < margin || c.x + margin >= w || c.y + margin >= h {
             continue;
         }
@@ -201,15 +216,32 @@ fn match_features(
     cfg: &RectifyConfig,
 ) -> Vec<Match> {
     let (max_dy, max_dx) = (cfg.max_row_shift * size.h(), cfg.max_col_shift * size.w());
-    let best = |from: &BriefDescriptor, to: &[BriefDescriptor]| -> Option<(usize, u32, u32)> {
+    // Each side's descriptors by row, so a search visits only the rows within reach.
+    let by_row = |d: &[BriefDescriptor]| -> (Vec<usize>, Vec<f32>) {
+        let mut order: Vec<usize> = (0..d.len()).collect();
+        order.sort_by_key(|&i| (d[i].corner.y, i));
+        let ys = order.iter().map(|&i| d[i].corner.y as f32).collect();
+        (order, ys)
+    };
+    let (ra, rb) = (by_row(da), by_row(db));
+    // The nearest descriptor (lowest index on ties) and the second-nearest distance.
+    let best = |from: &BriefDescriptor,
+                to: &[BriefDescriptor],
+                (order, ys): &(Vec<usize>, Vec<f32>)|
+     -> Option<(usize, u32, u32)> {
         let (fx, fy) = (from.corner.x as f32, from.corner.y as f32);
+        let first = ys.partition_point(|&y| y < fy - max_dy);
         let mut b = (usize::MAX, u32::MAX, u32::MAX);
-        for (j, d) in to.iter().enumerate() {
-            if (d.corner.y as f32 - fy).abs() > max_dy || (d.corner.x as f32 - fx).abs() > max_dx {
+        for (&j, &y) in order[first..].iter().zip(&ys[first..]) {
+            if y - fy > max_dy {
+                break;
+            }
+            let d = &to[j];
+            if (d.corner.x as f32 - fx).abs() > max_dx {
                 continue;
             }
             let h = from.hamming_distance(d);
-            if h < b.1 {
+            if h < b.1 || (h == b.1 && j < b.0) {
                 b = (j, h, b.1);
             } else if h < b.2 {
                 b.2 = h;
@@ -220,11 +252,11 @@ fn match_features(
     da.par_iter()
         .enumerate()
         .filter_map(|(i, a)| {
-            let (j, d1, d2) = best(a, db)?;
+            let (j, d1, d2) = best(a, db, &rb)?;
             if d1 > cfg.max_hamming || (d1 as f32) >= cfg.ratio * d2 as f32 {
                 return None;
             }
-            let (back, _, _) = best(&db[j], da)?;
+            let (back, _, _) = best(&db[j], da, &ra)?;
             (back == i).then(|| Match {
                 a: (a.corner.x as f64, a.corner.y as f64),
                 b: (db[j].corner.x as f64, db[j].corner.y as f64),
@@ -241,21 +273,30 @@ fn refine(a: &GrayImage, b: &GrayImage, matches: Vec<Match>) -> Vec<Match> {
     const R: i64 = 5;
     const S: i64 = 2;
     let (w, h) = (a.width() as i64, a.height() as i64);
+    const N: usize = ((2 * R + 1) * (2 * R + 1)) as usize;
     let (pa, pb) = (a.as_raw(), b.as_raw());
-    let patch = |img: &[u8], cx: i64, cy: i64| -> Option<Vec<f64>> {
+    // The zero-mean, unit-norm patch around (cx, cy); None at the border or where flat.
+    let patch = |img: &[u8], cx: i64, cy: i64| -> Option<[f64; N]> {
         if cx - R < 0 || cy - R < 0 || cx + R >= w || cy + R >= h {
             return None;
         }
-        let mut v = Vec::with_capacity(((2 * R + 1) * (2 * R + 1)) as usize);
+        let mut v = [0.0; N];
+        let mut k = 0;
         for y in cy - R..=cy + R {
-            for x in cx - R..=cx + R {
-                v.push(img[(y * w + x) as usize] as f64);
+            let row = (y * w + cx - R) as usize;
+            for &p in &img[row..row + (2 * R + 1) as usize] {
+                v[k] = p as f64;
+                k += 1;
             }
         }
-        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let mean = v.iter().sum::<f64>() / N as f64;
         v.iter_mut().for_each(|x| *x -= mean);
         let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        (norm > 1e-6).then(|| v.iter().map(|x| x / norm).collect())
+        if norm <= 1e-6 {
+            return None;
+        }
+        v.iter_mut().for_each(|x| *x /= norm);
+        Some(v)
     };
     matches
         .into_par_iter()
@@ -453,22 +494,32 @@ fn refine_motion(
     let (mut r, mut t) = (r0, t0);
     let mut lambda = 1e-3;
     let mut cur = residuals(&r, &t);
+    let mut cur_cost = cost(&cur);
     for _ in 0..200 {
+        // Forward-difference Jacobian, accumulated straight into JᵀJ and Jᵀr (5x5, 5).
         let h = 1e-7;
-        let n = cur.len();
-        let mut j = nalgebra::DMatrix::<f64>::zeros(n, 5);
-        for k in 0..5 {
-            let mut p = [0.0; 5];
-            p[k] = h;
-            let (rk, tk) = model(&r, &t, &p);
-            let rk_res = residuals(&rk, &tk);
-            for i in 0..n {
-                j[(i, k)] = (rk_res[i] - cur[i]) / h;
+        let cols: Vec<Vec<f64>> = (0..5)
+            .map(|k| {
+                let mut p = [0.0; 5];
+                p[k] = h;
+                let (rk, tk) = model(&r, &t, &p);
+                residuals(&rk, &tk)
+                    .iter()
+                    .zip(&cur)
+                    .map(|(a, b)| (a - b) / h)
+                    .collect()
+            })
+            .collect();
+        let mut hm = nalgebra::Matrix5::<f64>::zeros();
+        let mut g = nalgebra::Vector5::<f64>::zeros();
+        for a in 0..5 {
+            g[a] = cols[a].iter().zip(&cur).map(|(j, e)| j * e).sum();
+            for b in a..5 {
+                let v: f64 = cols[a].iter().zip(&cols[b]).map(|(x, y)| x * y).sum();
+                hm[(a, b)] = v;
+                hm[(b, a)] = v;
             }
         }
-        let jt = j.transpose();
-        let g = &jt * nalgebra::DVector::from_vec(cur.clone());
-        let mut hm = &jt * &j;
         for k in 0..5 {
             hm[(k, k)] *= 1.0 + lambda;
         }
@@ -478,10 +529,14 @@ fn refine_motion(
         let p = [step[0], step[1], step[2], step[3], step[4]];
         let (rn, tn) = model(&r, &t, &p);
         let next = residuals(&rn, &tn);
-        if cost(&next) < cost(&cur) {
-            (r, t, cur) = (rn, tn, next);
+        let next_cost = cost(&next);
+        if next_cost < cur_cost {
+            let gain = (cur_cost - next_cost) / cur_cost.max(f64::MIN_POSITIVE);
+            (r, t, cur, cur_cost) = (rn, tn, next, next_cost);
             lambda = (lambda * 0.3).max(1e-9);
-            if step.norm() < 1e-12 {
+            // Converged: a step of 1e-10 rad (or on the unit sphere) moves nothing by a
+            // pixel's billionth; a relative gain under 1e-12 is rounding.
+            if step.norm() < 1e-10 || gain < 1e-12 {
                 break;
             }
         } else {
@@ -582,7 +637,10 @@ pub fn estimate(
     };
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut best: Vec<usize> = Vec::new();
-    for _ in 0..cfg.ransac_iterations {
+    let mut needed = cfg.ransac_iterations;
+    let mut iteration = 0;
+    while iteration < needed {
+        iteration += 1;
         let mut idx = [0usize; 8];
         for i in 0..8 {
             loop {
@@ -600,6 +658,11 @@ pub fn estimate(
         let inl = inliers_of(&e);
         if inl.len() > best.len() {
             best = inl;
+            let all_in = (best.len() as f64 / norm.len() as f64).powi(8);
+            let n = (1.0 - cfg.ransac_confidence).ln() / (1.0 - all_in).ln();
+            if n.is_finite() && n >= 0.0 {
+                needed = needed.min(n.ceil() as usize);
+            }
         }
     }
     // Re-fit on all inliers, then take the inliers of the re-fit.
@@ -804,4 +867,56 @@ pub fn rectify(
             h_right: to_array(&hb),
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Blocky random texture: high contrast (0..255) on the left half, ±8 grey levels around
+    /// mid-grey on the right half, as a dim or backlit obstacle would look.
+    fn two_contrast_image(w: u32, h: u32) -> GrayImage {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let blocks: Vec<u8> = (0..(w / 3 + 1) * (h / 3 + 1))
+            .map(|_| rng.random())
+            .collect();
+        GrayImage::from_fn(w, h, |x, y| {
+            let v = blocks[((y / 3) * (w / 3 + 1) + x / 3) as usize];
+            image::Luma([if x < w / 2 { v } else { 120 + v / 16 }])
+        })
+    }
+
+    #[test]
+    fn empty_cells_take_weaker_corners_and_the_others_keep_theirs() {
+        let img = two_contrast_image(200, 120);
+        let cfg = RectifyConfig::default();
+        let both = features(&img, &cfg);
+        let strict = features(
+            &img,
+            &RectifyConfig {
+                fast_min_threshold: 20,
+                ..cfg
+            },
+        );
+        // The ±8 half has no corner at threshold 20; at 7, most of its cells (10 px cells
+        // inside the 17 px margin: columns 100..183, rows 17..103, 81 cells) have one.
+        let right = |v: &[Point<u32>]| v.iter().filter(|p| p.x >= 103).count();
+        assert_eq!(right(&strict), 0);
+        assert!(
+            right(&both) >= 50,
+            "{} corners on the dim half",
+            right(&both)
+        );
+        // A cell that has a corner at 20 keeps the same one.
+        let cell = |p: &Point<u32>| (p.x / cfg.grid_cell, p.y / cfg.grid_cell);
+        assert!(
+            strict.len() >= 50,
+            "{} corners on the bright half",
+            strict.len()
+        );
+        for p in &strict {
+            let q = both.iter().find(|q| cell(q) == cell(p)).expect("cell kept");
+            assert_eq!(q, p);
+        }
+    }
 }

@@ -67,7 +67,8 @@ fn shipped_model_beats_every_constant_on_unseen_maps() {
         })
         .sum::<f64>()
         / targets.len() as f64;
-    // Measured when shipped: 0.157 against 0.237 (models/README.md).
+    // Measured: 0.174 against 0.216 (models/README.md; the sample was re-made when the
+    // rectifier learnt a second FAST threshold; 0.157 against 0.237 on the earlier sample).
     assert!(
         stats.loss < 0.8 * constant_loss,
         "loss {} vs best constant {constant_loss}",
