@@ -36,7 +36,7 @@ unit:
 
 # Re-creates the checked-in sample (a test checks that this reproduces it byte for byte).
 sample:
-	$(CARGO) run -p deepfly-train --bin dftrain -- data synth --env all --count 30 --seed 7 -o datasets/sample --val-every 6 --unlabelled 4 --force
+	$(CARGO) run -p deepfly-train --bin dftrain -- data synth --env all --count 30 --seed 8 -o datasets/sample --val-every 6 --unlabelled 4 --force
 
 # Re-creates models/ (models/README.md): 1,500 synthetic maps, configs/demo.toml, export, eval.
 MODEL_RUN ?= runs/demo

@@ -1,13 +1,14 @@
 //! The shipped model (models/demo.safetensors + demo.json, made by `make model`; see
 //! models/README.md) reads back into Burn and has learnt something real: on
-//! datasets/sample — 26 labelled maps of worlds it never saw (synth seed 7; it was trained
+//! datasets/sample — 26 labelled maps of worlds it never saw (synth seed 8; it was trained
 //! on seed 11) — its loss is well below that of the best constant prediction for those very
 //! maps (their own mean target, computed here from the labels).
 
 use burn::prelude::*;
 use deepfly_core::augment::Augmentation;
 use deepfly_core::dataset::Dataset;
-use deepfly_core::target::TARGET_LEN;
+use deepfly_core::target::{TARGET_LEN, decode};
+use deepfly_core::waypoint::{Waypoint, choose_waypoint};
 use deepfly_train::eval::evaluate;
 use deepfly_train::export::import;
 use deepfly_train::train::TrainConfig;
@@ -67,15 +68,34 @@ fn shipped_model_beats_every_constant_on_unseen_maps() {
         })
         .sum::<f64>()
         / targets.len() as f64;
-    // Measured: 0.174 against 0.216 (models/README.md; the sample was re-made when the
-    // rectifier learnt a second FAST threshold; 0.157 against 0.237 on the earlier sample).
+    // Measured: 0.235 against 0.370 (models/README.md).
     assert!(
         stats.loss < 0.8 * constant_loss,
         "loss {} vs best constant {constant_loss}",
         stats.loss
     );
 
-    // Not asserted: its waypoint success (0.769) equals that of the constant's centred
-    // waypoint on these maps; it has not learnt better waypoints than "straight ahead"
-    // (models/README.md).
+    // Not asserted, printed: the constant's waypoint (the centre of its biggest decoded box)
+    // succeeds nearly as often as the model's (0.577 against 0.654; models/README.md).
+    let constant: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
+    let constant_ok = ids
+        .iter()
+        .filter(|id| {
+            let s = ds.sample(id).expect("listed");
+            let frame = ds.size();
+            let boxes = decode(&constant, frame, &cfg.target).unwrap().boxes();
+            let truth = &s.label.boxes;
+            match choose_waypoint(&boxes, frame) {
+                Waypoint::NoNavigableSpace => truth.is_empty(),
+                Waypoint::Target { pixel, .. } => truth.iter().any(|t| {
+                    pixel.0 >= t.x0 && pixel.0 < t.x1 && pixel.1 >= t.y0 && pixel.1 < t.y1
+                }),
+            }
+        })
+        .count();
+    println!(
+        "waypoint success: model {:.3}, best constant {:.3}",
+        stats.waypoint_success,
+        constant_ok as f64 / ids.len() as f64
+    );
 }
