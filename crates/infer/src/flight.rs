@@ -2,6 +2,7 @@
 //! lighting × seed × planner, and the summary over all of them.
 
 use crate::fly::{FlyConfig, FrameSource, Observer, Oracle, VehicleLink, fly};
+use crate::mav::{MavlinkConfig, MavlinkLink};
 use crate::pipeline::{Pipeline, Planner};
 use crate::report::{FlightLog, FlightSummary, markdown, trajectory_png};
 use crate::simfly::{Sim, SimHandle};
@@ -22,8 +23,10 @@ pub struct FlyArgs {
     /// `files:A.png,B.png,...` (frames in order, two per cycle).
     #[arg(long)]
     pub source: String,
-    /// Where commands go: `sim` (the simulated vehicle; the default with a sim source) or
-    /// `stdout` (JSON lines; the default otherwise).
+    /// Where commands go: `sim` (the simulated vehicle; the default with a sim source),
+    /// `stdout` (JSON lines; the default otherwise) or `mavlink:ADDRESS` (a PX4 or ArduPilot
+    /// vehicle: `mavlink:udpout:127.0.0.1:14540`, `mavlink:udpin:0.0.0.0:14550`,
+    /// `mavlink:tcpout:HOST:5760`, `mavlink:serial:/dev/ttyUSB0:921600`; [mavlink] in --config).
     #[arg(long)]
     pub link: Option<String>,
     /// Who picks the waypoint; several (comma-separated) fly the same seeds each.
@@ -66,6 +69,8 @@ pub struct FlyFile {
     pub fly: FlyConfig,
     /// The simulated vehicle's sideways move (deepfly-sim's manoeuvre model).
     pub manoeuvre: ManoeuvreConfig,
+    /// The MAVLink link (`--link mavlink:...`).
+    pub mavlink: MavlinkConfig,
 }
 
 enum Source {
@@ -134,10 +139,16 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
         .link
         .as_deref()
         .unwrap_or(if is_sim { "sim" } else { "stdout" });
+    let mavlink = link.strip_prefix("mavlink:");
     match link {
         "sim" if !is_sim => bail!("--link sim needs --source sim:ENV"),
         "sim" | "stdout" => {}
-        other => bail!("--link {other}: expected sim or stdout"),
+        _ if mavlink.is_some() && is_sim => bail!(
+            "--link {link}: the simulator's frames are not that vehicle's camera; fly a real \
+             vehicle with a real source (files:, replay:)"
+        ),
+        _ if mavlink.is_some() => file.mavlink.validate().map_err(anyhow::Error::msg)?,
+        other => bail!("--link {other}: expected sim, stdout or mavlink:ADDRESS"),
     }
     let lightings = a
         .lighting
@@ -274,9 +285,18 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
                     Source::Files(paths) => ("files", FilesSource::new(paths.clone())),
                     Source::Sim { .. } => unreachable!("matched above"),
                 };
-                let mut link = PrintLink::stdout();
                 let name = format!("{kind}-{}", planner.name());
-                run_one(name, planner, &mut src, &mut link, None, None)?;
+                match mavlink {
+                    Some(addr) => {
+                        let mut link = MavlinkLink::connect(addr, file.mavlink)
+                            .with_context(|| format!("--link {link}"))?;
+                        run_one(name, planner, &mut src, &mut link, None, None)?;
+                    }
+                    None => {
+                        let mut link = PrintLink::stdout();
+                        run_one(name, planner, &mut src, &mut link, None, None)?;
+                    }
+                }
             }
         }
     }

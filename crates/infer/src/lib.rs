@@ -6,6 +6,7 @@
 pub mod deptheval;
 pub mod flight;
 pub mod fly;
+pub mod mav;
 pub mod net;
 pub mod pipeline;
 pub mod report;

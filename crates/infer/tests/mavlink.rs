@@ -1,0 +1,320 @@
+//! dfinfer's MAVLink link against a third-party implementation: pymavlink, playing a PX4 or
+//! ArduPilot autopilot on loopback (`tests/peers/autopilot.py`). pymavlink decodes what
+//! dfinfer sends; the peer reports every heartbeat, setpoint and command it saw, and its own
+//! verdicts, which the tests print and check. Expected values are worked by hand from the
+//! commands (a slide of 0.25 m to the left from heading 0 is 0.25 m west, and so on) and from
+//! the MAVLink common message set (MAV_FRAME_LOCAL_NED = 1, MAV_TYPE_ONBOARD_CONTROLLER = 18,
+//! MAV_AUTOPILOT_INVALID = 8, MAV_CMD_NAV_LAND = 21, MAV_CMD_DO_SET_MODE = 176,
+//! MAV_CMD_COMPONENT_ARM_DISARM = 400, MAV_CMD_NAV_TAKEOFF = 22).
+
+use deepfly_infer::fly::{Command, LinkError, VehicleLink};
+use deepfly_infer::mav::{Firmware, MavlinkConfig, MavlinkLink};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+struct Peer {
+    child: Child,
+    report: PathBuf,
+    _dir: tempfile::TempDir,
+    port: u16,
+}
+
+/// Starts the peer, or None (with a notice) where pymavlink is missing outside CI.
+fn peer(extra: &[&str]) -> Option<Peer> {
+    let have = std::process::Command::new("python3")
+        .args(["-c", "import pymavlink"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !have {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must have pymavlink (make test installs it)"
+        );
+        eprintln!("skipping: pymavlink is not installed (make test installs it)");
+        return None;
+    }
+    let port = {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        s.local_addr().unwrap().port()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("report.json");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/autopilot.py");
+    let child = std::process::Command::new("python3")
+        .arg(script)
+        .args(["--port", &port.to_string(), "--report"])
+        .arg(&report)
+        .args(["--duration", "40"])
+        .args(extra)
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    Some(Peer {
+        child,
+        report,
+        _dir: dir,
+        port,
+    })
+}
+
+impl Peer {
+    /// Waits (bounded) for the peer to write its report after the landing.
+    fn report(mut self) -> Value {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(20) {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                assert!(status.success(), "the peer failed: {status}");
+                let v: Value =
+                    serde_json::from_slice(&std::fs::read(&self.report).unwrap()).unwrap();
+                for line in v["verdicts"].as_array().unwrap() {
+                    println!("peer: {}", line.as_str().unwrap());
+                }
+                return v;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        panic!("the peer did not finish");
+    }
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn cfg() -> MavlinkConfig {
+    MavlinkConfig {
+        connect_timeout_s: 10.0,
+        ..MavlinkConfig::default()
+    }
+}
+
+fn close(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol
+}
+
+/// Arm, take-off, slide, leg, land against the peer as `firmware`; returns the report.
+fn scripted_flight(firmware: &str) -> Option<Value> {
+    let peer = peer(&["--firmware", firmware])?;
+    let mut link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg())
+        .expect("connects, arms, climbs");
+    assert_eq!(
+        link.firmware(),
+        if firmware == "px4" {
+            Firmware::Px4
+        } else {
+            Firmware::Ardupilot
+        }
+    );
+    let start = link.odometry().expect("odometry");
+    // Climbed to 1.5 m (arrival within 0.1 m).
+    assert!(close(start.position_m[2], 1.5, 0.1), "{start:?}");
+    link.execute(&Command::Slide { right_m: -0.25 }).unwrap();
+    let slid = link.odometry().unwrap();
+    // Heading 0 (north): the left is west, -x in the loop's east-north-up frame.
+    assert!(
+        close(slid.position_m[0] - start.position_m[0], -0.25, 0.1),
+        "{slid:?}"
+    );
+    // A leg towards a waypoint 30° right: forward 4.33, right 2.5, turn 30°.
+    link.execute(&Command::Leg {
+        forward_m: 4.33,
+        right_m: 2.5,
+        up_m: 0.0,
+        yaw_deg: 30.0,
+    })
+    .unwrap();
+    let leg = link.odometry().unwrap();
+    assert!(
+        close(leg.position_m[1] - slid.position_m[1], 4.33, 0.1),
+        "{leg:?}"
+    );
+    assert!(
+        close(leg.position_m[0] - slid.position_m[0], 2.5, 0.1),
+        "{leg:?}"
+    );
+    assert!(close(leg.yaw_deg, 30.0, 5.0), "{leg:?}");
+    link.execute(&Command::Hover).unwrap();
+    link.execute(&Command::Land).unwrap();
+    let events = link.events();
+    assert!(events.iter().any(|e| e.contains("landing")), "{events:?}");
+    // Keep heartbeats going while the peer finishes its landing.
+    let report = peer.report();
+    drop(link);
+    Some(report)
+}
+
+fn check_stream(r: &Value) {
+    assert_eq!(r["heartbeat_fields_ok"], true, "{}", r["verdicts"]);
+    let hb: Vec<&Value> = r["heartbeats"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|h| h["src"][1] == 191)
+        .collect();
+    assert!(hb.len() >= 3, "{} heartbeats", hb.len());
+    for h in &hb {
+        assert_eq!(h["type"], 18);
+        assert_eq!(h["autopilot"], 8);
+        assert_eq!(h["mavlink_version"], 3);
+        assert_eq!(h["src"][0], 1);
+    }
+    let sps = r["setpoints"].as_array().unwrap();
+    assert!(sps.len() > 20);
+    for s in sps {
+        assert_eq!(s["frame"], 1, "{s}");
+        assert_eq!(s["type_mask"], 2552, "{s}");
+        assert_eq!(s["target_system"], 1);
+        assert_eq!(s["target_component"], 1);
+        assert_eq!(s["vx"], 0.0);
+        assert_eq!(s["yaw_rate"], 0.0);
+    }
+    assert!(
+        r["setpoint_rate_hz"].as_f64().unwrap() > 2.0,
+        "{}",
+        r["verdicts"]
+    );
+    // Streamed throughout: never a gap that would end Offboard (PX4: 0.5 s).
+    assert!(
+        r["setpoint_max_gap_s"].as_f64().unwrap() < 0.5,
+        "{}",
+        r["verdicts"]
+    );
+    let verdicts = r["verdicts"].to_string();
+    assert!(!verdicts.contains("left Offboard"), "{verdicts}");
+    assert!(!verdicts.contains("refused"), "{verdicts}");
+}
+
+/// The setpoints of the leg: the last distinct target before landing, in local NED.
+fn leg_target(r: &Value) -> (f64, f64, f64, f64) {
+    let sps = r["setpoints"].as_array().unwrap();
+    let land = r["land_command_at"].as_f64().unwrap();
+    let far = sps
+        .iter()
+        .filter(|s| s["t"].as_f64().unwrap() < land)
+        .max_by(|a, b| {
+            a["x"]
+                .as_f64()
+                .unwrap()
+                .total_cmp(&b["x"].as_f64().unwrap())
+        })
+        .unwrap();
+    let g = |k: &str| far[k].as_f64().unwrap();
+    (g("x"), g("y"), g("z"), g("yaw"))
+}
+
+#[test]
+fn px4_offboard_flight_seen_by_pymavlink() {
+    let Some(r) = scripted_flight("px4") else {
+        return;
+    };
+    check_stream(&r);
+    let cmds: Vec<i64> = r["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["command"].as_i64().unwrap())
+        .filter(|&c| c != 511) // SET_MESSAGE_INTERVAL
+        .collect();
+    // PX4: Offboard (after the stream started), arm, then land; no NAV_TAKEOFF.
+    assert_eq!(cmds, [176, 400, 21], "{}", r["commands"]);
+    let set_mode = &r["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["command"] == 176)
+        .unwrap();
+    assert_eq!(set_mode["p1"], 1.0); // MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert_eq!(set_mode["p2"], 6.0); // PX4 main mode Offboard
+    let first_sp = r["setpoints"][0]["t"].as_f64().unwrap();
+    assert!(
+        first_sp < set_mode["t"].as_f64().unwrap() - 0.5,
+        "stream before Offboard"
+    );
+    // The leg's target, by hand: from (0 N, -0.25 E, -1.5 D) at heading 0, forward 4.33 m
+    // (north) and 2.5 m right (east), heading 30°.
+    let (n, e, d, yaw) = leg_target(&r);
+    assert!(
+        close(n, 4.33, 0.1) && close(e, 2.25, 0.1) && close(d, -1.5, 0.1),
+        "{n} {e} {d}"
+    );
+    assert!(close(yaw.to_degrees(), 30.0, 0.5), "{yaw}");
+    assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
+}
+
+#[test]
+fn ardupilot_guided_flight_seen_by_pymavlink() {
+    let Some(r) = scripted_flight("ardupilot") else {
+        return;
+    };
+    check_stream(&r);
+    let cmds: Vec<i64> = r["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["command"].as_i64().unwrap())
+        .filter(|&c| c != 511)
+        .collect();
+    // ArduPilot: GUIDED, arm, NAV_TAKEOFF to 1.5 m, then land.
+    assert_eq!(cmds, [176, 400, 22, 21], "{}", r["commands"]);
+    let cs = r["commands"].as_array().unwrap();
+    assert_eq!(cs.iter().find(|c| c["command"] == 176).unwrap()["p2"], 4.0);
+    assert_eq!(cs.iter().find(|c| c["command"] == 22).unwrap()["p7"], 1.5);
+    assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
+}
+
+#[test]
+fn lost_heartbeat_mid_leg_holds_then_lands() {
+    let cfg = MavlinkConfig {
+        heartbeat_timeout_s: 1.5,
+        ..cfg()
+    };
+    let Some(peer) = peer(&["--silence-after-leg", "0.5"]) else {
+        return;
+    };
+    let mut link =
+        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg).expect("connects");
+    let t = Instant::now();
+    let e = link
+        .execute(&Command::Leg {
+            forward_m: 10.0,
+            right_m: 0.0,
+            up_m: 0.0,
+            yaw_deg: 0.0,
+        })
+        .unwrap_err();
+    assert!(matches!(e, LinkError::Lost(_)), "{e}");
+    assert!(e.to_string().contains("heartbeat"), "{e}");
+    // What the loop does next (fly.rs's end of flight): hover (refused: the link is lost,
+    // but the hold target is streamed), then land (still sent, and acknowledged).
+    assert!(link.execute(&Command::Hover).is_err());
+    link.execute(&Command::Land).unwrap();
+    let r = peer.report();
+    let silence = r["silence_at"].as_f64().expect("the peer went silent");
+    let land = r["land_command_at"].as_f64().unwrap();
+    // Land sent within the heartbeat timeout plus a second of the silence.
+    assert!(land - silence < 1.5 + 1.0, "silence {silence} land {land}");
+    assert!(t.elapsed() < Duration::from_secs(10));
+    // Hold: the last setpoint before the land command came after the silence and is where
+    // the vehicle was (under 1.5 m/s × 3 s from the start), not the leg's end, 10 m north.
+    let last = r["setpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .rfind(|s| s["t"].as_f64().unwrap() < land)
+        .unwrap();
+    assert!(last["t"].as_f64().unwrap() > silence, "{last}");
+    let x = last["x"].as_f64().unwrap();
+    assert!(x < 5.0, "held at {x} m north, the leg ended at 10 m");
+    let at = r["final_position"][0].as_f64().unwrap();
+    assert!((at - x).abs() < 0.5, "landed at {at} m north, held at {x}");
+    assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
+    let events = link.events();
+    assert!(events.iter().any(|e| e.contains("link lost")), "{events:?}");
+}
