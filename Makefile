@@ -31,7 +31,7 @@ clippy:
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
 
 unit:
-	python3 -c "import safetensors, numpy, pymavlink" 2>/dev/null || python3 -m pip install --quiet safetensors numpy pymavlink
+	python3 -c "import safetensors, numpy, pymavlink, mavsdk" 2>/dev/null || python3 -m pip install --quiet safetensors numpy pymavlink mavsdk
 	$(CARGO) test --workspace --locked
 
 # Re-creates the checked-in sample (a test checks that this reproduces it byte for byte).

@@ -21,7 +21,9 @@
 //! `telemetry_timeout_s`, and the command in progress fails with [`LinkError::Lost`] after the
 //! streamed target is set to the last known position (hold); a command the vehicle refuses, or
 //! does not acknowledge after `command_attempts` tries, fails with [`LinkError::Refused`]. The
-//! loop then hovers and lands (the land command is still sent). Every transition is logged.
+//! loop then hovers and lands (the land command is still sent). Landing is the firmware's land
+//! mode (PX4 AUTO.LAND, ArduPilot LAND) by DO_SET_MODE, else MAV_CMD_NAV_LAND. Every
+//! transition is logged.
 
 use crate::fly::{Command, LinkError, Odometry, VehicleLink};
 use mavlink::dialects::common::{
@@ -41,8 +43,12 @@ use std::time::{Duration, Instant};
 pub const TYPE_MASK: u16 = 0x9F8;
 /// PX4's custom main mode "Offboard" (px4_custom_mode.h), in DO_SET_MODE's param2.
 pub const PX4_MAIN_MODE_OFFBOARD: f32 = 6.0;
-/// ArduCopter's mode number for GUIDED, in DO_SET_MODE's param2.
+/// PX4's main mode AUTO and its sub-mode LAND (px4_custom_mode.h), DO_SET_MODE's param2, 3.
+pub const PX4_MAIN_MODE_AUTO: f32 = 4.0;
+pub const PX4_SUB_MODE_AUTO_LAND: f32 = 6.0;
+/// ArduCopter's mode numbers for GUIDED and LAND, in DO_SET_MODE's param2.
 pub const ARDUCOPTER_MODE_GUIDED: f32 = 4.0;
+pub const ARDUCOPTER_MODE_LAND: f32 = 9.0;
 
 /// Which autopilot is on the other end.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -471,14 +477,14 @@ impl MavlinkLink {
             (f, _) => f,
         };
         self.log(format!("firmware {:?}", self.firmware));
-        // Telemetry at 20 Hz; an autopilot that streams it anyway may refuse, which is fine.
+        // Telemetry at 20 Hz: asked once, not waited for (an autopilot that streams it anyway
+        // may not answer); what counts is that it comes, checked next.
         for id in [32.0, 30.0] {
-            if let Err(e) = self.command(
+            self.send_command(
                 MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
                 [id, 50_000.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            ) {
-                self.log(format!("message interval for message {id}: {e}"));
-            }
+                0,
+            )?;
         }
         let here = loop {
             if let Some(p) = self.pose() {
@@ -560,10 +566,8 @@ impl MavlinkLink {
         *self.shared.target.lock().expect("target") = Some(t);
     }
 
-    /// Sends a COMMAND_LONG and waits for its COMMAND_ACK: accepted → Ok; in progress → keep
-    /// waiting; temporarily rejected or no answer → send again (up to `command_attempts`);
-    /// denied, unsupported or failed → refused.
-    fn command(&self, cmd: MavCmd, p: [f32; 7]) -> Result<(), LinkError> {
+    /// Sends a COMMAND_LONG once (`confirmation` counts the tries, from 0).
+    fn send_command(&self, cmd: MavCmd, p: [f32; 7], confirmation: u32) -> Result<(), LinkError> {
         let (sys, comp) = self
             .shared
             .vehicle
@@ -571,24 +575,31 @@ impl MavlinkLink {
             .expect("vehicle")
             .id
             .ok_or_else(|| LinkError::Lost("no vehicle heartbeat yet".into()))?;
+        self.shared
+            .send(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                param1: p[0],
+                param2: p[1],
+                param3: p[2],
+                param4: p[3],
+                param5: p[4],
+                param6: p[5],
+                param7: p[6],
+                command: cmd,
+                target_system: sys,
+                target_component: comp,
+                confirmation: confirmation.min(255) as u8,
+            }))
+    }
+
+    /// Sends a COMMAND_LONG and waits for its COMMAND_ACK: accepted → Ok; in progress → keep
+    /// waiting; temporarily rejected or no answer → send again (up to `command_attempts`);
+    /// denied, unsupported or failed → refused.
+    fn command(&self, cmd: MavCmd, p: [f32; 7]) -> Result<(), LinkError> {
         let wait = Duration::from_secs_f64(self.cfg.ack_timeout_s);
         let mut last = "no answer".to_string();
         for attempt in 0..self.cfg.command_attempts {
             let sent = Instant::now();
-            self.shared
-                .send(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                    param1: p[0],
-                    param2: p[1],
-                    param3: p[2],
-                    param4: p[3],
-                    param5: p[4],
-                    param6: p[5],
-                    param7: p[6],
-                    command: cmd,
-                    target_system: sys,
-                    target_component: comp,
-                    confirmation: attempt.min(255) as u8,
-                }))?;
+            self.send_command(cmd, p, attempt)?;
             let mut deadline = sent + wait;
             loop {
                 let result = {
@@ -718,11 +729,26 @@ impl MavlinkLink {
 impl VehicleLink for MavlinkLink {
     fn execute(&mut self, cmd: &Command) -> Result<(), LinkError> {
         if let Command::Land = cmd {
-            self.log("landing".into());
-            let r = self.command(
-                MavCmd::MAV_CMD_NAV_LAND,
-                [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, 0.0],
-            );
+            // The firmware's own land mode first (PX4 AUTO.LAND, ArduPilot LAND: what both
+            // and MAVSDK's ActionServer answer), then MAV_CMD_NAV_LAND.
+            let (name, p) = match self.firmware {
+                Firmware::Px4 => ("AUTO.LAND", [PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LAND]),
+                _ => ("LAND", [ARDUCOPTER_MODE_LAND, 0.0]),
+            };
+            self.log(format!("landing: mode {name}"));
+            let flag = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32;
+            let r = self
+                .command(
+                    MavCmd::MAV_CMD_DO_SET_MODE,
+                    [flag, p[0], p[1], 0.0, 0.0, 0.0, 0.0],
+                )
+                .or_else(|e| {
+                    self.log(format!("land mode: {e}; MAV_CMD_NAV_LAND"));
+                    self.command(
+                        MavCmd::MAV_CMD_NAV_LAND,
+                        [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, 0.0],
+                    )
+                });
             if r.is_ok() {
                 // The autopilot lands on its own; a stream would fight it (ArduPilot) or be
                 // ignored (PX4).

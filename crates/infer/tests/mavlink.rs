@@ -1,5 +1,6 @@
-//! dfinfer's MAVLink link against a third-party implementation: pymavlink, playing a PX4 or
-//! ArduPilot autopilot on loopback (`tests/peers/autopilot.py`). pymavlink decodes what
+//! dfinfer's MAVLink link against third-party implementations on loopback: pymavlink, playing
+//! a PX4 or ArduPilot autopilot (`tests/peers/autopilot.py`), and MAVSDK, whose ActionServer
+//! and MavlinkDirectServer play the autopilot (`tests/peers/mavsdk_autopilot.py`). pymavlink decodes what
 //! dfinfer sends; the peer reports every heartbeat, setpoint and command it saw, and its own
 //! verdicts, which the tests print and check. Expected values are worked by hand from the
 //! commands (a slide of 0.25 m to the left from heading 0 is 0.25 m west, and so on) and from
@@ -21,18 +22,22 @@ struct Peer {
     port: u16,
 }
 
-/// Starts the peer, or None (with a notice) where pymavlink is missing outside CI.
+/// Starts the pymavlink peer, or None (with a notice) where pymavlink is missing outside CI.
 fn peer(extra: &[&str]) -> Option<Peer> {
+    start_peer("pymavlink", "autopilot.py", extra)
+}
+
+fn start_peer(module: &str, script: &str, extra: &[&str]) -> Option<Peer> {
     let have = std::process::Command::new("python3")
-        .args(["-c", "import pymavlink"])
+        .args(["-c", &format!("import {module}")])
         .output()
         .is_ok_and(|o| o.status.success());
     if !have {
         assert!(
             std::env::var("CI").is_err(),
-            "CI must have pymavlink (make test installs it)"
+            "CI must have Python's {module} (make test installs it)"
         );
-        eprintln!("skipping: pymavlink is not installed (make test installs it)");
+        eprintln!("skipping: Python's {module} is not installed (make test installs it)");
         return None;
     }
     let port = {
@@ -41,7 +46,9 @@ fn peer(extra: &[&str]) -> Option<Peer> {
     };
     let dir = tempfile::tempdir().unwrap();
     let report = dir.path().join("report.json");
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/autopilot.py");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/peers")
+        .join(script);
     let child = std::process::Command::new("python3")
         .arg(script)
         .args(["--port", &port.to_string(), "--report"])
@@ -222,8 +229,13 @@ fn px4_offboard_flight_seen_by_pymavlink() {
         .map(|c| c["command"].as_i64().unwrap())
         .filter(|&c| c != 511) // SET_MESSAGE_INTERVAL
         .collect();
-    // PX4: Offboard (after the stream started), arm, then land; no NAV_TAKEOFF.
-    assert_eq!(cmds, [176, 400, 21], "{}", r["commands"]);
+    // PX4: Offboard (after the stream started), arm, then AUTO.LAND; no NAV_TAKEOFF.
+    assert_eq!(cmds, [176, 400, 176], "{}", r["commands"]);
+    let land = r["commands"].as_array().unwrap().last().unwrap();
+    assert_eq!(
+        (land["p2"].as_f64(), land["p3"].as_f64()),
+        (Some(4.0), Some(6.0))
+    );
     let set_mode = &r["commands"]
         .as_array()
         .unwrap()
@@ -261,10 +273,12 @@ fn ardupilot_guided_flight_seen_by_pymavlink() {
         .map(|c| c["command"].as_i64().unwrap())
         .filter(|&c| c != 511)
         .collect();
-    // ArduPilot: GUIDED, arm, NAV_TAKEOFF to 1.5 m, then land.
-    assert_eq!(cmds, [176, 400, 22, 21], "{}", r["commands"]);
+    // ArduPilot: GUIDED, arm, NAV_TAKEOFF to 1.5 m, then mode LAND (9).
+    assert_eq!(cmds, [176, 400, 22, 176], "{}", r["commands"]);
+    let land = r["commands"].as_array().unwrap().last().unwrap();
+    assert_eq!(land["p2"], 9.0);
     let cs = r["commands"].as_array().unwrap();
-    assert_eq!(cs.iter().find(|c| c["command"] == 176).unwrap()["p2"], 4.0);
+    assert_eq!(cs.iter().find(|c| c["command"] == 176).unwrap()["p2"], 4.0); // GUIDED
     assert_eq!(cs.iter().find(|c| c["command"] == 22).unwrap()["p7"], 1.5);
     assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
 }
@@ -317,4 +331,82 @@ fn lost_heartbeat_mid_leg_holds_then_lands() {
     assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
     let events = link.events();
     assert!(events.iter().any(|e| e.contains("link lost")), "{events:?}");
+}
+
+#[test]
+fn mavsdk_action_server_accepts_arm_offboard_and_the_leg() {
+    let Some(peer) = start_peer("mavsdk", "mavsdk_autopilot.py", &[]) else {
+        return;
+    };
+    let cfg = MavlinkConfig {
+        // MAVSDK's autopilot component follows PX4's modes.
+        firmware: Firmware::Px4,
+        ..cfg()
+    };
+    let mut link =
+        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg).expect("connects");
+    link.execute(&Command::Slide { right_m: -0.25 }).unwrap();
+    link.execute(&Command::Leg {
+        forward_m: 4.33,
+        right_m: 2.5,
+        up_m: 0.0,
+        yaw_deg: 30.0,
+    })
+    .unwrap();
+    link.execute(&Command::Land).unwrap();
+    let r = peer.report();
+    drop(link);
+    // MAVSDK discovered dfinfer and decoded its heartbeat (libmav's field names).
+    let hb: Vec<&Value> = r["heartbeats"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|h| h["src"] == serde_json::json!([1, 191]))
+        .collect();
+    assert!(hb.len() >= 3, "{}", r["verdicts"]);
+    for h in &hb {
+        assert_eq!(
+            (h["type"].as_i64(), h["autopilot"].as_i64()),
+            (Some(18), Some(8)),
+            "{h}"
+        );
+        assert_eq!(h["mavlink_version"], 3);
+    }
+    // ActionServer: the arm request and Offboard accepted (result 1 = SUCCESS), then LAND.
+    assert_eq!(r["arms"][0]["arm"], true, "{}", r["arms"]);
+    assert_eq!(r["arms"][0]["result"], "1");
+    let modes: Vec<&str> = r["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["mode"].as_str().unwrap())
+        .collect();
+    assert_eq!(modes, ["OFFBOARD", "LAND"], "{}", r["modes"]);
+    // The setpoints as MAVSDK decoded them: > 2 Hz, frame and mask, and the leg's values.
+    assert!(r["setpoint_rate_hz"].as_f64().unwrap() > 2.0);
+    assert!(r["setpoint_max_gap_s"].as_f64().unwrap() < 0.5);
+    let sps = r["setpoints"].as_array().unwrap();
+    for sp in sps {
+        assert_eq!(sp["coordinate_frame"], 1, "{sp}");
+        assert_eq!(sp["type_mask"], 2552, "{sp}");
+        assert_eq!(
+            (
+                sp["target_system"].as_i64(),
+                sp["target_component"].as_i64()
+            ),
+            (Some(1), Some(1))
+        );
+    }
+    // By hand: climb to 1.5 m, 0.25 m west, then 4.33 m north and 2.5 m east, heading 30°.
+    let leg = sps.last().unwrap();
+    let g = |k: &str| leg[k].as_f64().unwrap();
+    assert!(
+        close(g("x"), 4.33, 0.1) && close(g("y"), 2.25, 0.1),
+        "{leg}"
+    );
+    assert!(
+        close(g("z"), -1.5, 0.1) && close(g("yaw").to_degrees(), 30.0, 0.5),
+        "{leg}"
+    );
+    assert!(r["landed_at"].as_f64().is_some(), "{}", r["verdicts"]);
 }

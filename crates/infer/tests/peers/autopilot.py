@@ -97,12 +97,16 @@ while now() < args.duration:
         elif kind == "COMMAND_LONG":
             c = msg.command
             commands.append(dict(t=now(), command=c, p1=msg.param1, p2=msg.param2,
-                                 p7=msg.param7, confirmation=msg.confirmation,
+                                 p3=msg.param3, p7=msg.param7, confirmation=msg.confirmation,
                                  target_system=msg.target_system,
                                  target_component=msg.target_component))
             if c == mav.MAV_CMD_DO_SET_MODE:
                 want = int(msg.param2)
-                if PX4:
+                if (PX4 and want == 4 and int(msg.param3) == 6) or (not PX4 and want == 9):
+                    landing = True  # AUTO.LAND / LAND
+                    mode = (want << 16 | int(msg.param3) << 24) if PX4 else want
+                    ack(c, mav.MAV_RESULT_ACCEPTED)
+                elif PX4:
                     recent = [s for s in setpoints if s["t"] > now() - 1.0]
                     if want == 6 and len(recent) < 3:
                         verdicts.append("PX4 refused Offboard: no setpoint stream yet")
@@ -194,7 +198,14 @@ if len(ours) >= 2:
 frames = sorted({s["frame"] for s in setpoints})
 masks = sorted({s["type_mask"] for s in setpoints})
 verdicts.append(f"{len(setpoints)} setpoints, frames {frames}, type masks {masks}")
-first_land = next((c["t"] for c in commands if c["command"] == mav.MAV_CMD_NAV_LAND), None)
+def is_land(c):
+    if c["command"] == mav.MAV_CMD_NAV_LAND:
+        return True
+    return c["command"] == mav.MAV_CMD_DO_SET_MODE and (
+        (PX4 and int(c["p2"]) == 4 and int(c["p3"]) == 6) or (not PX4 and int(c["p2"]) == 9))
+
+
+first_land = next((c["t"] for c in commands if is_land(c)), None)
 stream = [s["t"] for s in setpoints if first_land is None or s["t"] <= first_land]
 max_gap = max((b - a for a, b in zip(stream, stream[1:])), default=None)
 rate = (len(stream) - 1) / (stream[-1] - stream[0]) if len(stream) > 1 else 0.0
