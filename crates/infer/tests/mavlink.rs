@@ -410,3 +410,59 @@ fn mavsdk_action_server_accepts_arm_offboard_and_the_leg() {
     );
     assert!(r["landed_at"].as_f64().is_some(), "{}", r["verdicts"]);
 }
+
+#[test]
+fn lost_telemetry_mid_leg_holds_then_lands() {
+    let Some(peer) = peer(&["--silence-telemetry-after-leg", "0.5"]) else {
+        return;
+    };
+    let mut link =
+        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg()).expect("connects");
+    let t = Instant::now();
+    let e = link
+        .execute(&Command::Leg {
+            forward_m: 10.0,
+            right_m: 0.0,
+            up_m: 0.0,
+            yaw_deg: 0.0,
+        })
+        .unwrap_err();
+    // 0.5 s into the leg, plus the 1 s telemetry timeout, plus slack.
+    assert!(t.elapsed() < Duration::from_secs(4), "{:?}", t.elapsed());
+    assert!(e.to_string().contains("no position telemetry"), "{e}");
+    assert!(link.execute(&Command::Hover).is_err());
+    link.execute(&Command::Land).unwrap();
+    let r = peer.report();
+    let quiet = r["telemetry_silence_at"]
+        .as_f64()
+        .expect("telemetry stopped");
+    let land = r["land_command_at"].as_f64().unwrap();
+    assert!(land - quiet < 1.0 + 1.0, "quiet {quiet} land {land}");
+    let last = r["setpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .rfind(|s| s["t"].as_f64().unwrap() < land)
+        .unwrap();
+    assert!(
+        last["x"].as_f64().unwrap() < 5.0,
+        "held at the last seen position: {last}"
+    );
+    assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
+}
+
+#[test]
+fn a_refused_arm_request_is_an_error_naming_the_command() {
+    let Some(peer) = peer(&["--deny-arm", "--duration", "8"]) else {
+        return;
+    };
+    let e = MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg())
+        .err()
+        .expect("refused");
+    assert!(matches!(e, LinkError::Refused(_)), "{e}");
+    let text = e.to_string();
+    assert!(
+        text.contains("MAV_CMD_COMPONENT_ARM_DISARM") && text.contains("DENIED"),
+        "{text}"
+    );
+}

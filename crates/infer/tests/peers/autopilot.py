@@ -10,7 +10,9 @@ message dfinfer sends; at the end the peer writes what it saw and its own verdic
     autopilot.py --port P --report FILE [--firmware px4|ardupilot] [--silence-after-leg S]
 
 --silence-after-leg S: S seconds after a target more than 1 m away appears (a leg), stop
-sending heartbeats (telemetry goes on), to test dfinfer's failsafe.
+sending heartbeats (telemetry goes on), to test dfinfer's failsafe;
+--silence-telemetry-after-leg S: the same for LOCAL_POSITION_NED and ATTITUDE (heartbeats go
+on); --deny-arm: refuse the arm request (MAV_RESULT_DENIED).
 """
 
 import argparse
@@ -27,6 +29,8 @@ ap.add_argument("--port", type=int, required=True)
 ap.add_argument("--report", required=True)
 ap.add_argument("--firmware", default="px4", choices=["px4", "ardupilot"])
 ap.add_argument("--silence-after-leg", type=float, default=None)
+ap.add_argument("--silence-telemetry-after-leg", type=float, default=None)
+ap.add_argument("--deny-arm", action="store_true")
 ap.add_argument("--duration", type=float, default=60.0)
 args = ap.parse_args()
 
@@ -52,6 +56,7 @@ takeoff_alt = None
 heartbeats, setpoints, commands = [], [], []
 verdicts = []
 silence_at = None
+tel_silence_at = None
 leg_seen_at = None
 last_hb = last_tel = -1.0
 
@@ -118,8 +123,12 @@ while now() < args.duration:
                     mode = want
                     ack(c, mav.MAV_RESULT_ACCEPTED)
             elif c == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-                armed = msg.param1 == 1.0
-                ack(c, mav.MAV_RESULT_ACCEPTED)
+                if args.deny_arm:
+                    verdicts.append("arm request denied (as told)")
+                    ack(c, mav.MAV_RESULT_DENIED)
+                else:
+                    armed = msg.param1 == 1.0
+                    ack(c, mav.MAV_RESULT_ACCEPTED)
             elif c == mav.MAV_CMD_NAV_TAKEOFF:
                 if PX4 or not (armed and in_control()):
                     ack(c, mav.MAV_RESULT_DENIED)
@@ -140,6 +149,11 @@ while now() < args.duration:
         if t - leg_seen_at >= args.silence_after_leg:
             silence_at = t
             verdicts.append(f"heartbeat stopped at {t:.2f} s, mid-leg")
+    tel = args.silence_telemetry_after_leg
+    if leg_seen_at is not None and tel is not None and tel_silence_at is None:
+        if t - leg_seen_at >= tel:
+            tel_silence_at = t
+            verdicts.append(f"telemetry stopped at {t:.2f} s, mid-leg")
 
     # PX4's offboard loss: no setpoint for 0.5 s (COM_OF_LOSS_T) while in Offboard.
     if PX4 and in_control() and armed and not landing and setpoints:
@@ -176,7 +190,7 @@ while now() < args.duration:
             base, mode, mav.MAV_STATE_ACTIVE if armed else mav.MAV_STATE_STANDBY,
         )
         last_hb = t
-    if t - last_tel >= 0.05:
+    if tel_silence_at is None and t - last_tel >= 0.05:
         ms = int(t * 1000)
         m.mav.local_position_ned_send(ms, pos[0], pos[1], pos[2], vel[0], vel[1], vel[2])
         m.mav.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
@@ -213,7 +227,7 @@ verdicts.append(f"setpoint rate {rate:.1f} Hz, longest gap {max_gap} s until lan
 report = dict(
     firmware=args.firmware, heartbeats=heartbeats, setpoints=setpoints, commands=commands,
     verdicts=verdicts, heartbeat_fields_ok=hb_ok, setpoint_rate_hz=rate,
-    setpoint_max_gap_s=max_gap, silence_at=silence_at, landed_at=landed_at,
+    setpoint_max_gap_s=max_gap, silence_at=silence_at, telemetry_silence_at=tel_silence_at, landed_at=landed_at,
     land_command_at=first_land, final_position=pos, final_yaw=yaw, mode=mode,
 )
 tmp = args.report + ".tmp"
