@@ -30,8 +30,13 @@ fmt:
 clippy:
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
 
+# Peers of the loopback tests: pymavlink and MAVSDK (MAVLink autopilots), GStreamer with
+# openh264enc (an RTP/H.264 camera), Python's safetensors (reads exported weights).
+GST_PACKAGES = gstreamer1.0-tools gstreamer1.0-plugins-base gstreamer1.0-plugins-good gstreamer1.0-plugins-bad
+SUDO = $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 unit:
 	python3 -c "import safetensors, numpy, pymavlink, mavsdk" 2>/dev/null || python3 -m pip install --quiet safetensors numpy pymavlink mavsdk
+	gst-inspect-1.0 openh264enc >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(GST_PACKAGES) >/dev/null; }
 	$(CARGO) test --workspace --locked
 
 # Re-creates the checked-in sample (a test checks that this reproduces it byte for byte).

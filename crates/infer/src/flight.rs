@@ -19,8 +19,9 @@ use std::process::ExitCode;
 #[derive(Debug, clap::Args)]
 pub struct FlyArgs {
     /// Where frames come from: `sim:ENV[,ENV...][:SEED]` (the simulator, which then also
-    /// plays the vehicle), `replay:DIR` (a folder written by --record) or
-    /// `files:A.png,B.png,...` (frames in order, two per cycle).
+    /// plays the vehicle), `rtp:HOST:PORT` (a live RTP/H.264 stream, as the Bebop sends to
+    /// port 55004), `replay:DIR` (a folder written by --record) or `files:A.png,B.png,...`
+    /// (frames in order, two per cycle).
     #[arg(long)]
     pub source: String,
     /// Where commands go: `sim` (the simulated vehicle; the default with a sim source),
@@ -77,6 +78,7 @@ enum Source {
     Sim { envs: Vec<Env>, seed: u64 },
     Replay(PathBuf),
     Files(Vec<PathBuf>),
+    Rtp(String),
 }
 
 /// `sim:ENV[,ENV...][:SEED]` (seed 1 when not given): the environments and the seed; `None`
@@ -105,6 +107,12 @@ fn parse_source(s: &str) -> Result<Source> {
         let (envs, seed) = sim?;
         return Ok(Source::Sim { envs, seed });
     }
+    if let Some(a) = s.strip_prefix("rtp:") {
+        if a.parse::<std::net::SocketAddr>().is_err() {
+            bail!("--source {s}: expected rtp:HOST:PORT, for example rtp:0.0.0.0:55004");
+        }
+        return Ok(Source::Rtp(a.to_string()));
+    }
     if let Some(d) = s.strip_prefix("replay:") {
         return Ok(Source::Replay(PathBuf::from(d)));
     }
@@ -119,7 +127,7 @@ fn parse_source(s: &str) -> Result<Source> {
         }
         return Ok(Source::Files(v));
     }
-    bail!("--source {s}: expected sim:ENV[:SEED], replay:DIR or files:A.png,B.png")
+    bail!("--source {s}: expected sim:ENV[:SEED], rtp:HOST:PORT, replay:DIR or files:A.png,B.png")
 }
 
 pub fn run(a: &FlyArgs) -> Result<ExitCode> {
@@ -275,14 +283,21 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
                 }
             }
         }
-        Source::Replay(_) | Source::Files(_) => {
+        Source::Replay(_) | Source::Files(_) | Source::Rtp(_) => {
             for &planner in &a.planner {
                 if crate::fly::STOP.load(std::sync::atomic::Ordering::SeqCst) {
                     break;
                 }
-                let (kind, mut src) = match &source {
-                    Source::Replay(dir) => ("replay", FilesSource::recording(dir)?),
-                    Source::Files(paths) => ("files", FilesSource::new(paths.clone())),
+                let (kind, mut src): (&str, Box<dyn FrameSource>) = match &source {
+                    Source::Replay(dir) => ("replay", Box::new(FilesSource::recording(dir)?)),
+                    Source::Files(paths) => ("files", Box::new(FilesSource::new(paths.clone()))),
+                    Source::Rtp(addr) => (
+                        "rtp",
+                        Box::new(
+                            crate::rtp::RtpSource::bind(addr)
+                                .with_context(|| format!("--source {}", a.source))?,
+                        ),
+                    ),
                     Source::Sim { .. } => unreachable!("matched above"),
                 };
                 let name = format!("{kind}-{}", planner.name());
@@ -290,11 +305,11 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
                     Some(addr) => {
                         let mut link = MavlinkLink::connect(addr, file.mavlink)
                             .with_context(|| format!("--link {link}"))?;
-                        run_one(name, planner, &mut src, &mut link, None, None)?;
+                        run_one(name, planner, src.as_mut(), &mut link, None, None)?;
                     }
                     None => {
                         let mut link = PrintLink::stdout();
-                        run_one(name, planner, &mut src, &mut link, None, None)?;
+                        run_one(name, planner, src.as_mut(), &mut link, None, None)?;
                     }
                 }
             }

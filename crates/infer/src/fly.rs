@@ -43,6 +43,11 @@ pub trait FrameSource {
     fn grab(&mut self) -> Result<Frame, SourceError>;
     /// For the log: what this source is.
     fn describe(&self) -> String;
+    /// Frames are live camera frames timed on [`crate::clock`] (so the loop can measure the
+    /// latency from capture to command); files, recordings and the simulator are not.
+    fn live(&self) -> bool {
+        false
+    }
 }
 
 /// What the loop asks of the vehicle. Offsets are in the body frame at the time of the
@@ -306,6 +311,8 @@ pub struct CycleRecord {
     pub command: Option<Command>,
     pub verdict: Option<Verdict>,
     pub timings_ms: Option<StageTimes>,
+    /// Live sources: frame B's capture to the command, milliseconds (the end-to-end latency).
+    pub latency_ms: Option<f64>,
 }
 
 /// How the flight ended.
@@ -417,6 +424,7 @@ pub fn fly(
             command: None,
             verdict: None,
             timings_ms: None,
+            latency_ms: None,
         };
         // Frame A, the move, frame B.
         let grab = |source: &mut dyn FrameSource| -> Result<Frame, String> {
@@ -539,6 +547,9 @@ pub fn fly(
         // The truth's verdict, before the vehicle moves.
         if let Some(o) = oracle.as_deref_mut() {
             rec.verdict = Some(judge(o, cfg, pipeline, &out, cmd, altitude));
+        }
+        if source.live() {
+            rec.latency_ms = Some((crate::clock::now_s() - b.time_s) * 1e3);
         }
         match cmd {
             Some(cmd) => {

@@ -3,6 +3,7 @@
 //! ([`fly`]) with its frame sources and vehicle links ([`sources`], the simulator in
 //! [`simfly`]), and what a flight leaves behind ([`report`]).
 
+pub mod clock;
 pub mod deptheval;
 pub mod flight;
 pub mod fly;
@@ -10,6 +11,7 @@ pub mod mav;
 pub mod net;
 pub mod pipeline;
 pub mod report;
+pub mod rtp;
 pub mod simfly;
 pub mod sources;
 

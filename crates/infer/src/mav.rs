@@ -686,6 +686,8 @@ impl MavlinkLink {
     /// Streams `t` until the vehicle is there and settled.
     fn go_to(&self, t: NedTarget, length_m: f64) -> Result<(), LinkError> {
         self.set_target(t);
+        // At once: the capture-to-setpoint latency should not wait for the stream's tick.
+        self.shared.send_setpoint();
         self.wait_arrival(&t, length_m)
     }
 
