@@ -20,8 +20,9 @@ use std::process::ExitCode;
 pub struct FlyArgs {
     /// Where frames come from: `sim:ENV[,ENV...][:SEED]` (the simulator, which then also
     /// plays the vehicle), `rtp:HOST:PORT` (a live RTP/H.264 stream, as the Bebop sends to
-    /// port 55004), `replay:DIR` (a folder written by --record) or `files:A.png,B.png,...`
-    /// (frames in order, two per cycle).
+    /// port 55004), `mjpeg:http://HOST/PATH` (an MJPEG camera), `folder:DIR` (a folder a
+    /// camera writes frames named by their Unix time into), `replay:DIR` (a folder written by
+    /// --record) or `files:A.png,B.png,...` (frames in order, two per cycle).
     #[arg(long)]
     pub source: String,
     /// Where commands go: `sim` (the simulated vehicle; the default with a sim source),
@@ -79,6 +80,8 @@ enum Source {
     Replay(PathBuf),
     Files(Vec<PathBuf>),
     Rtp(String),
+    Mjpeg(String),
+    Folder(PathBuf),
 }
 
 /// `sim:ENV[,ENV...][:SEED]` (seed 1 when not given): the environments and the seed; `None`
@@ -113,6 +116,12 @@ fn parse_source(s: &str) -> Result<Source> {
         }
         return Ok(Source::Rtp(a.to_string()));
     }
+    if let Some(u) = s.strip_prefix("mjpeg:") {
+        return Ok(Source::Mjpeg(u.to_string()));
+    }
+    if let Some(d) = s.strip_prefix("folder:") {
+        return Ok(Source::Folder(PathBuf::from(d)));
+    }
     if let Some(d) = s.strip_prefix("replay:") {
         return Ok(Source::Replay(PathBuf::from(d)));
     }
@@ -127,7 +136,10 @@ fn parse_source(s: &str) -> Result<Source> {
         }
         return Ok(Source::Files(v));
     }
-    bail!("--source {s}: expected sim:ENV[:SEED], rtp:HOST:PORT, replay:DIR or files:A.png,B.png")
+    bail!(
+        "--source {s}: expected sim:ENV[:SEED], rtp:HOST:PORT, mjpeg:http://..., folder:DIR, \
+         replay:DIR or files:A.png,B.png"
+    )
 }
 
 pub fn run(a: &FlyArgs) -> Result<ExitCode> {
@@ -283,7 +295,11 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
                 }
             }
         }
-        Source::Replay(_) | Source::Files(_) | Source::Rtp(_) => {
+        Source::Replay(_)
+        | Source::Files(_)
+        | Source::Rtp(_)
+        | Source::Mjpeg(_)
+        | Source::Folder(_) => {
             for &planner in &a.planner {
                 if crate::fly::STOP.load(std::sync::atomic::Ordering::SeqCst) {
                     break;
@@ -295,6 +311,20 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
                         "rtp",
                         Box::new(
                             crate::rtp::RtpSource::bind(addr)
+                                .with_context(|| format!("--source {}", a.source))?,
+                        ),
+                    ),
+                    Source::Mjpeg(url) => (
+                        "mjpeg",
+                        Box::new(
+                            crate::feeds::MjpegSource::open(url)
+                                .with_context(|| format!("--source {}", a.source))?,
+                        ),
+                    ),
+                    Source::Folder(dir) => (
+                        "folder",
+                        Box::new(
+                            crate::feeds::FolderSource::new(dir)
                                 .with_context(|| format!("--source {}", a.source))?,
                         ),
                     ),

@@ -5,6 +5,7 @@
 
 pub mod clock;
 pub mod deptheval;
+pub mod feeds;
 pub mod flight;
 pub mod fly;
 pub mod mav;

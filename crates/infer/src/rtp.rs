@@ -9,13 +9,14 @@
 //! built on a broken one is broken too).
 
 use crate::clock;
+use crate::feeds::LiveFrames;
 use crate::fly::{Frame, FrameSource, SourceError};
 use image::GrayImage;
 use openh264::decoder::Decoder;
 use openh264::formats::YUVSource;
 use std::net::UdpSocket;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -243,27 +244,11 @@ impl ClockMap {
     }
 }
 
-#[derive(Debug, Default)]
-struct Latest {
-    frame: Option<Frame>,
-    /// Arrival of the last packet, clock seconds.
-    packet_s: Option<f64>,
-    frames: u64,
-    dropped: u64,
-    error: Option<String>,
-    counts: PayloadCounts,
-}
-
-struct Shared {
-    latest: Mutex<Latest>,
-    ready: Condvar,
-    stop: AtomicBool,
-}
-
 /// `rtp:HOST:PORT` — listens for an RTP/H.264 stream on that UDP address.
 pub struct RtpSource {
     address: String,
-    shared: Arc<Shared>,
+    live: Arc<LiveFrames>,
+    counts: Arc<Mutex<PayloadCounts>>,
     thread: Option<JoinHandle<()>>,
     /// A grab waits this long for a fresh frame before the stream counts as stopped.
     pub frame_timeout_s: f64,
@@ -281,16 +266,14 @@ impl RtpSource {
             .map_err(|e| SourceError::Lost(format!("rtp:{address}: {e}")))?;
         let decoder = Decoder::new()
             .map_err(|e| SourceError::Lost(format!("rtp:{address}: H.264 decoder: {e}")))?;
-        let shared = Arc::new(Shared {
-            latest: Mutex::new(Latest::default()),
-            ready: Condvar::new(),
-            stop: AtomicBool::new(false),
-        });
-        let s = shared.clone();
-        let thread = std::thread::spawn(move || receive(sock, decoder, s));
+        let live = Arc::new(LiveFrames::default());
+        let counts = Arc::new(Mutex::new(PayloadCounts::default()));
+        let (l, c) = (live.clone(), counts.clone());
+        let thread = std::thread::spawn(move || receive(sock, decoder, &l, &c));
         Ok(Self {
             address: address.to_string(),
-            shared,
+            live,
+            counts,
             thread: Some(thread),
             frame_timeout_s: 2.0,
             last_s: f64::NEG_INFINITY,
@@ -300,17 +283,23 @@ impl RtpSource {
     /// Frames decoded and access units dropped (lost packets, or waiting for an IDR), and the
     /// payload kinds seen.
     pub fn stats(&self) -> (u64, u64, PayloadCounts) {
-        let l = self.shared.latest.lock().expect("latest");
-        (l.frames, l.dropped, l.counts)
+        let l = self.live.state.lock().expect("live state");
+        (l.frames, l.dropped, *self.counts.lock().expect("counts"))
     }
 }
 
-fn receive(sock: UdpSocket, mut decoder: Decoder, shared: Arc<Shared>) {
+fn receive(
+    sock: UdpSocket,
+    mut decoder: Decoder,
+    live: &LiveFrames,
+    counts: &Mutex<PayloadCounts>,
+) {
     let mut buf = vec![0u8; 65536];
     let mut depack = Depacketizer::default();
     let mut clock_map = ClockMap::default();
     let mut need_idr = true;
-    while !shared.stop.load(Ordering::SeqCst) {
+    let dropped = || live.state.lock().expect("live state").dropped += 1;
+    while !live.stop.load(Ordering::SeqCst) {
         let n = match sock.recv(&mut buf) {
             Ok(n) => n,
             Err(e)
@@ -321,29 +310,24 @@ fn receive(sock: UdpSocket, mut decoder: Decoder, shared: Arc<Shared>) {
             {
                 continue;
             }
-            Err(e) => {
-                shared.latest.lock().expect("latest").error = Some(e.to_string());
-                shared.ready.notify_all();
-                return;
-            }
+            Err(e) => return live.fail(e.to_string()),
         };
         let now = clock::now_s();
         let Ok((h, payload)) = parse_rtp(&buf[..n]) else {
             continue;
         };
-        shared.latest.lock().expect("latest").packet_s = Some(now);
-        for au in depack.push(&h, payload, now) {
-            let mut l = shared.latest.lock().expect("latest");
-            l.counts = depack.counts;
+        live.state.lock().expect("live state").data_s = Some(now);
+        let aus = depack.push(&h, payload, now);
+        *counts.lock().expect("counts") = depack.counts;
+        for au in aus {
             if !au.complete {
                 need_idr = true;
             }
             if need_idr && !(au.complete && au.idr) {
-                l.dropped += 1;
+                dropped();
                 continue;
             }
-            drop(l);
-            let decoded = match decoder.decode(&au.annex_b) {
+            let image = match decoder.decode(&au.annex_b) {
                 Ok(Some(yuv)) => {
                     let (w, hgt) = yuv.dimensions();
                     let stride = yuv.strides().0;
@@ -352,26 +336,21 @@ fn receive(sock: UdpSocket, mut decoder: Decoder, shared: Arc<Shared>) {
                     for (row, out) in img.chunks_exact_mut(w).enumerate() {
                         out.copy_from_slice(&y[row * stride..row * stride + w]);
                     }
-                    Some(img)
+                    img
                 }
-                Ok(None) => None,
+                Ok(None) => {
+                    dropped();
+                    continue;
+                }
                 Err(_) => {
                     need_idr = true;
-                    None
+                    dropped();
+                    continue;
                 }
             };
-            let mut l = shared.latest.lock().expect("latest");
-            match decoded {
-                Some(image) => {
-                    need_idr = false;
-                    let time_s = clock_map.capture_s(au.rtp_timestamp, au.arrival_s);
-                    l.frame = Some(Frame { image, time_s });
-                    l.frames += 1;
-                    drop(l);
-                    shared.ready.notify_all();
-                }
-                None => l.dropped += 1,
-            }
+            need_idr = false;
+            let time_s = clock_map.capture_s(au.rtp_timestamp, au.arrival_s);
+            live.publish(Frame { image, time_s });
         }
     }
 }
@@ -380,34 +359,13 @@ impl FrameSource for RtpSource {
     /// The first frame captured after this call (older ones are stale: the vehicle may have
     /// moved since), waiting up to `frame_timeout_s`.
     fn grab(&mut self) -> Result<Frame, SourceError> {
-        let called = clock::now_s();
-        let deadline = called + self.frame_timeout_s;
-        let mut l = self.shared.latest.lock().expect("latest");
-        loop {
-            if let Some(e) = &l.error {
-                return Err(SourceError::Lost(format!("rtp:{}: {e}", self.address)));
-            }
-            if let Some(f) = &l.frame
-                && f.time_s >= called
-                && f.time_s > self.last_s
-            {
-                self.last_s = f.time_s;
-                return Ok(f.clone());
-            }
-            let now = clock::now_s();
-            if now >= deadline {
-                let why = match l.packet_s {
-                    None => "no RTP packet received".to_string(),
-                    Some(p) => format!("last packet {:.1} s ago", now - p),
-                };
-                return Err(SourceError::Lost(format!(
-                    "rtp:{}: no fresh frame in {:.1} s ({why}; {} frames decoded)",
-                    self.address, self.frame_timeout_s, l.frames
-                )));
-            }
-            let wait = Duration::from_secs_f64((deadline - now).clamp(0.001, 0.1));
-            l = self.shared.ready.wait_timeout(l, wait).expect("latest").0;
-        }
+        let name = format!("rtp:{}", self.address);
+        self.live.wait_fresh(
+            clock::now_s(),
+            &mut self.last_s,
+            self.frame_timeout_s,
+            &name,
+        )
     }
 
     fn describe(&self) -> String {
@@ -421,7 +379,7 @@ impl FrameSource for RtpSource {
 
 impl Drop for RtpSource {
     fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::SeqCst);
+        self.live.stop.store(true, Ordering::SeqCst);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }

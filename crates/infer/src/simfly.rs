@@ -500,4 +500,73 @@ mod tests {
             s.pose.yaw
         );
     }
+
+    /// A live source's cycles carry the capture-to-command latency: at least the cycle's
+    /// compute (frame B is taken before it), and not absurdly more.
+    #[test]
+    fn live_sources_log_the_latency_from_capture_to_command() {
+        use crate::fly::{CycleRecord, FlyConfig, Frame, FrameSource, Observer, SourceError, fly};
+        use crate::pipeline::{Pipeline, Planner};
+        struct Live(SimHandle);
+        impl FrameSource for Live {
+            fn grab(&mut self) -> Result<Frame, SourceError> {
+                let mut f = self.0.grab()?;
+                f.time_s = crate::clock::now_s();
+                Ok(f)
+            }
+            fn describe(&self) -> String {
+                "live sim".into()
+            }
+            fn live(&self) -> bool {
+                true
+            }
+        }
+        let mut sim = world_of(Vec::new());
+        sim.manoeuvre = ManoeuvreConfig::exact();
+        let h = SimHandle::new(sim);
+        let (mut src, mut veh) = (Live(h.clone()), h.clone());
+        let mut p = Pipeline::new(
+            None,
+            Planner::Labeller,
+            Intrinsics::BEBOP1,
+            Default::default(),
+        )
+        .unwrap();
+        struct Records(Vec<CycleRecord>);
+        impl Observer for Records {
+            fn cycle(
+                &mut self,
+                r: &CycleRecord,
+                _: Option<(&GrayImage, &GrayImage)>,
+                _: Option<&CycleOutput>,
+            ) {
+                self.0.push(r.clone());
+            }
+            fn event(&mut self, _: &str) {}
+        }
+        let mut obs = Records(Vec::new());
+        let cfg = FlyConfig {
+            legs: 1,
+            ..FlyConfig::default()
+        };
+        let end = fly(&cfg, &mut p, &mut src, &mut veh, None, &mut obs);
+        assert_eq!(end.legs, 1, "{}", end.reason);
+        let leg = obs
+            .0
+            .iter()
+            .find(|r| r.outcome == crate::fly::Outcome::Leg)
+            .unwrap();
+        let latency = leg.latency_ms.expect("a live source's cycle has a latency");
+        let compute = leg.timings_ms.unwrap().total;
+        assert!(
+            latency >= compute && latency < compute + 5_000.0,
+            "{latency} vs {compute}"
+        );
+        // Not live: none.
+        let h = SimHandle::new(world_of(Vec::new()));
+        let (mut src, mut veh) = (h.clone(), h.clone());
+        let mut obs = Records(Vec::new());
+        fly(&cfg, &mut p, &mut src, &mut veh, None, &mut obs);
+        assert!(obs.0.iter().all(|r| r.latency_ms.is_none()));
+    }
 }

@@ -1,0 +1,98 @@
+//! dfinfer's MJPEG source against an HTTP server from Python's standard library streaming
+//! JPEG pictures that GStreamer's jpegenc made (`tests/peers/mjpeg_server.py`): every frame
+//! received is, pixel for pixel, one of the pictures sent (decoded the same way from the
+//! files), with and without Content-Length in the parts, and the end of the stream is
+//! reported.
+
+use deepfly_infer::feeds::MjpegSource;
+use deepfly_infer::fly::FrameSource;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+fn jpegs(dir: &Path) -> Option<Vec<PathBuf>> {
+    let ok = Command::new("gst-inspect-1.0")
+        .arg("jpegenc")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must have GStreamer (make test installs it)"
+        );
+        eprintln!("skipping: GStreamer's jpegenc is not installed (make test installs it)");
+        return None;
+    }
+    let pipeline = format!(
+        "videotestsrc num-buffers=4 pattern=ball ! video/x-raw,width=640,height=368 \
+         ! jpegenc ! multifilesink location={}/f%02d.jpg",
+        dir.display()
+    );
+    let s = Command::new("gst-launch-1.0")
+        .arg("-q")
+        .args(pipeline.split_whitespace())
+        .status()
+        .unwrap();
+    assert!(s.success());
+    Some((0..4).map(|i| dir.join(format!("f{i:02}.jpg"))).collect())
+}
+
+fn stream(files: &[PathBuf], no_length: bool) {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/mjpeg_server.py");
+    let mut cmd = Command::new("python3");
+    cmd.arg(script).args([
+        "--port",
+        &port.to_string(),
+        "--fps",
+        "20",
+        "--duration",
+        "2",
+    ]);
+    if no_length {
+        cmd.arg("--no-length");
+    }
+    let mut server = cmd.args(files).spawn().unwrap();
+    let sent: Vec<image::GrayImage> = files
+        .iter()
+        .map(|f| image::open(f).unwrap().to_luma8())
+        .collect();
+    // The server needs a moment to listen.
+    std::thread::sleep(std::time::Duration::from_millis(700));
+    let mut src = MjpegSource::open(&format!("http://127.0.0.1:{port}/stream.mjpg")).unwrap();
+    let mut t = f64::NEG_INFINITY;
+    for _ in 0..8 {
+        let f = src.grab().expect("a frame");
+        assert_eq!(f.image.dimensions(), (640, 368));
+        assert!(sent.contains(&f.image), "a frame that was not sent");
+        assert!(f.time_s > t);
+        t = f.time_s;
+    }
+    src.frame_timeout_s = 3.0;
+    let e = loop {
+        match src.grab() {
+            Ok(_) => continue,
+            Err(e) => break e,
+        }
+    };
+    assert!(e.to_string().contains("the stream ended"), "{e}");
+    let (frames, dropped) = src.stats();
+    println!("{frames} frames, {dropped} dropped");
+    assert_eq!(dropped, 0);
+    assert!(server.wait().unwrap().success());
+}
+
+#[test]
+fn mjpeg_over_http_with_and_without_content_length() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(files) = jpegs(dir.path()) else {
+        return;
+    };
+    stream(&files, false);
+    stream(&files, true);
+}
