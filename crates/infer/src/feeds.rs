@@ -45,15 +45,15 @@ impl LiveFrames {
         self.ready.notify_all();
     }
 
-    /// The first frame captured at or after `called` and after `*last_s`, waiting up to
-    /// `timeout_s`; `name` goes into the errors.
+    /// The first frame captured from now on, and after `*last_s` (each grab a newer one),
+    /// waiting up to `timeout_s`; `name` goes into the errors.
     pub fn wait_fresh(
         &self,
-        called: f64,
         last_s: &mut f64,
         timeout_s: f64,
         name: &str,
     ) -> Result<Frame, SourceError> {
+        let called = clock::now_s();
         let deadline = called + timeout_s;
         let mut s = self.state.lock().expect("live state");
         loop {
@@ -286,12 +286,8 @@ fn receive_mjpeg(url: &str, live: &LiveFrames) -> Result<(), String> {
 impl FrameSource for MjpegSource {
     fn grab(&mut self) -> Result<Frame, SourceError> {
         let name = format!("mjpeg:{}", self.url);
-        self.live.wait_fresh(
-            clock::now_s(),
-            &mut self.last_s,
-            self.frame_timeout_s,
-            &name,
-        )
+        self.live
+            .wait_fresh(&mut self.last_s, self.frame_timeout_s, &name)
     }
 
     fn describe(&self) -> String {

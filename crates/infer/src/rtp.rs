@@ -360,12 +360,8 @@ impl FrameSource for RtpSource {
     /// moved since), waiting up to `frame_timeout_s`.
     fn grab(&mut self) -> Result<Frame, SourceError> {
         let name = format!("rtp:{}", self.address);
-        self.live.wait_fresh(
-            clock::now_s(),
-            &mut self.last_s,
-            self.frame_timeout_s,
-            &name,
-        )
+        self.live
+            .wait_fresh(&mut self.last_s, self.frame_timeout_s, &name)
     }
 
     fn describe(&self) -> String {

@@ -8,6 +8,8 @@
 //! MAV_AUTOPILOT_INVALID = 8, MAV_CMD_NAV_LAND = 21, MAV_CMD_DO_SET_MODE = 176,
 //! MAV_CMD_COMPONENT_ARM_DISARM = 400, MAV_CMD_NAV_TAKEOFF = 22).
 
+mod common;
+
 use deepfly_infer::fly::{Command, LinkError, VehicleLink};
 use deepfly_infer::mav::{Firmware, MavlinkConfig, MavlinkLink};
 use serde_json::Value;
@@ -28,22 +30,11 @@ fn peer(extra: &[&str]) -> Option<Peer> {
 }
 
 fn start_peer(module: &str, script: &str, extra: &[&str]) -> Option<Peer> {
-    let have = std::process::Command::new("python3")
-        .args(["-c", &format!("import {module}")])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !have {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI must have Python's {module} (make test installs it)"
-        );
-        eprintln!("skipping: Python's {module} is not installed (make test installs it)");
+    let import = format!("import {module}");
+    if !common::have("python3", &["-c", &import], &format!("Python's {module}")) {
         return None;
     }
-    let port = {
-        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-        s.local_addr().unwrap().port()
-    };
+    let port = common::free_udp_port();
     let dir = tempfile::tempdir().unwrap();
     let report = dir.path().join("report.json");
     let script = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -216,19 +207,24 @@ fn leg_target(r: &Value) -> (f64, f64, f64, f64) {
     (g("x"), g("y"), g("z"), g("yaw"))
 }
 
+/// The COMMAND_LONGs the peer got, in order, without SET_MESSAGE_INTERVAL (511).
+fn commands(r: &Value) -> Vec<i64> {
+    r["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["command"].as_i64().unwrap())
+        .filter(|&c| c != 511)
+        .collect()
+}
+
 #[test]
 fn px4_offboard_flight_seen_by_pymavlink() {
     let Some(r) = scripted_flight("px4") else {
         return;
     };
     check_stream(&r);
-    let cmds: Vec<i64> = r["commands"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c["command"].as_i64().unwrap())
-        .filter(|&c| c != 511) // SET_MESSAGE_INTERVAL
-        .collect();
+    let cmds = commands(&r);
     // PX4: Offboard (after the stream started), arm, then AUTO.LAND; no NAV_TAKEOFF.
     assert_eq!(cmds, [176, 400, 176], "{}", r["commands"]);
     let land = r["commands"].as_array().unwrap().last().unwrap();
@@ -266,13 +262,7 @@ fn ardupilot_guided_flight_seen_by_pymavlink() {
         return;
     };
     check_stream(&r);
-    let cmds: Vec<i64> = r["commands"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c["command"].as_i64().unwrap())
-        .filter(|&c| c != 511)
-        .collect();
+    let cmds = commands(&r);
     // ArduPilot: GUIDED, arm, NAV_TAKEOFF to 1.5 m, then mode LAND (9).
     assert_eq!(cmds, [176, 400, 22, 176], "{}", r["commands"]);
     let land = r["commands"].as_array().unwrap().last().unwrap();
@@ -283,15 +273,21 @@ fn ardupilot_guided_flight_seen_by_pymavlink() {
     assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
 }
 
-#[test]
-fn lost_heartbeat_mid_leg_holds_then_lands() {
-    let cfg = MavlinkConfig {
-        heartbeat_timeout_s: 1.5,
-        ..cfg()
-    };
-    let Some(peer) = peer(&["--silence-after-leg", "0.5"]) else {
-        return;
-    };
+/// A 10 m leg north that the peer interrupts (`peer_args`), then what the loop does after a
+/// lost link (fly.rs's end of flight): hover (refused: the link is lost, but the hold target is
+/// streamed at once), then land (still sent, and acknowledged). Checks, from the peer's side,
+/// that the land came within `within_s` of `quiet_key`'s time, that the last setpoint before it
+/// was the hold — after the loss, where the vehicle was last seen (under 1.5 m/s × 3 s from
+/// the start), not the leg's end at 10 m — and that the vehicle landed (there, when its
+/// telemetry still came: `landed_at_hold`). Returns the link's error.
+fn interrupted_leg(
+    peer_args: &[&str],
+    cfg: MavlinkConfig,
+    quiet_key: &str,
+    within_s: f64,
+    landed_at_hold: bool,
+) -> Option<LinkError> {
+    let peer = peer(peer_args)?;
     let mut link =
         MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg).expect("connects");
     let t = Instant::now();
@@ -304,33 +300,63 @@ fn lost_heartbeat_mid_leg_holds_then_lands() {
         })
         .unwrap_err();
     assert!(matches!(e, LinkError::Lost(_)), "{e}");
-    assert!(e.to_string().contains("heartbeat"), "{e}");
-    // What the loop does next (fly.rs's end of flight): hover (refused: the link is lost,
-    // but the hold target is streamed), then land (still sent, and acknowledged).
     assert!(link.execute(&Command::Hover).is_err());
     link.execute(&Command::Land).unwrap();
-    let r = peer.report();
-    let silence = r["silence_at"].as_f64().expect("the peer went silent");
-    let land = r["land_command_at"].as_f64().unwrap();
-    // Land sent within the heartbeat timeout plus a second of the silence.
-    assert!(land - silence < 1.5 + 1.0, "silence {silence} land {land}");
     assert!(t.elapsed() < Duration::from_secs(10));
-    // Hold: the last setpoint before the land command came after the silence and is where
-    // the vehicle was (under 1.5 m/s × 3 s from the start), not the leg's end, 10 m north.
+    let r = peer.report();
+    let quiet = r[quiet_key].as_f64().expect("the peer went quiet");
+    let land = r["land_command_at"].as_f64().unwrap();
+    assert!(
+        land - quiet < within_s,
+        "quiet at {quiet} s, land at {land} s"
+    );
     let last = r["setpoints"]
         .as_array()
         .unwrap()
         .iter()
         .rfind(|s| s["t"].as_f64().unwrap() < land)
         .unwrap();
-    assert!(last["t"].as_f64().unwrap() > silence, "{last}");
+    assert!(last["t"].as_f64().unwrap() > quiet, "{last}");
     let x = last["x"].as_f64().unwrap();
     assert!(x < 5.0, "held at {x} m north, the leg ended at 10 m");
     let at = r["final_position"][0].as_f64().unwrap();
-    assert!((at - x).abs() < 0.5, "landed at {at} m north, held at {x}");
+    assert!(
+        !landed_at_hold || (at - x).abs() < 0.5,
+        "landed at {at} m north, held at {x}"
+    );
     assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
     let events = link.events();
     assert!(events.iter().any(|e| e.contains("link lost")), "{events:?}");
+    Some(e)
+}
+
+#[test]
+fn lost_heartbeat_mid_leg_holds_then_lands() {
+    let cfg = MavlinkConfig {
+        heartbeat_timeout_s: 1.5,
+        ..cfg()
+    };
+    // Land within the heartbeat timeout plus a second of the silence.
+    if let Some(e) = interrupted_leg(
+        &["--silence-after-leg", "0.5"],
+        cfg,
+        "silence_at",
+        2.5,
+        true,
+    ) {
+        assert!(e.to_string().contains("heartbeat"), "{e}");
+    }
+}
+
+#[test]
+fn lost_telemetry_mid_leg_holds_then_lands() {
+    // Land within the 1 s telemetry timeout plus a second. The hold is where the vehicle
+    // was last seen, and it goes on moving unseen until the hold reaches it: it lands on the
+    // way back.
+    let args = ["--silence-telemetry-after-leg", "0.5"];
+    if let Some(e) = interrupted_leg(&args, cfg(), "telemetry_silence_at", 2.0, false) {
+        assert!(e.to_string().contains("no position telemetry"), "{e}");
+    }
 }
 
 #[test]
@@ -409,46 +435,6 @@ fn mavsdk_action_server_accepts_arm_offboard_and_the_leg() {
         "{leg}"
     );
     assert!(r["landed_at"].as_f64().is_some(), "{}", r["verdicts"]);
-}
-
-#[test]
-fn lost_telemetry_mid_leg_holds_then_lands() {
-    let Some(peer) = peer(&["--silence-telemetry-after-leg", "0.5"]) else {
-        return;
-    };
-    let mut link =
-        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg()).expect("connects");
-    let t = Instant::now();
-    let e = link
-        .execute(&Command::Leg {
-            forward_m: 10.0,
-            right_m: 0.0,
-            up_m: 0.0,
-            yaw_deg: 0.0,
-        })
-        .unwrap_err();
-    // 0.5 s into the leg, plus the 1 s telemetry timeout, plus slack.
-    assert!(t.elapsed() < Duration::from_secs(4), "{:?}", t.elapsed());
-    assert!(e.to_string().contains("no position telemetry"), "{e}");
-    assert!(link.execute(&Command::Hover).is_err());
-    link.execute(&Command::Land).unwrap();
-    let r = peer.report();
-    let quiet = r["telemetry_silence_at"]
-        .as_f64()
-        .expect("telemetry stopped");
-    let land = r["land_command_at"].as_f64().unwrap();
-    assert!(land - quiet < 1.0 + 1.0, "quiet {quiet} land {land}");
-    let last = r["setpoints"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .rfind(|s| s["t"].as_f64().unwrap() < land)
-        .unwrap();
-    assert!(
-        last["x"].as_f64().unwrap() < 5.0,
-        "held at the last seen position: {last}"
-    );
-    assert!(r["landed_at"].as_f64().is_some(), "the peer landed");
 }
 
 #[test]

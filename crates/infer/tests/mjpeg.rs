@@ -4,24 +4,15 @@
 //! files), with and without Content-Length in the parts, and the end of the stream is
 //! reported.
 
+mod common;
+
 use deepfly_infer::feeds::MjpegSource;
 use deepfly_infer::fly::FrameSource;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 fn jpegs(dir: &Path) -> Option<Vec<PathBuf>> {
-    let ok = Command::new("gst-inspect-1.0")
-        .arg("jpegenc")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI must have GStreamer (make test installs it)"
-        );
-        eprintln!("skipping: GStreamer's jpegenc is not installed (make test installs it)");
+    if !common::have("gst-inspect-1.0", &["jpegenc"], "GStreamer's jpegenc") {
         return None;
     }
     let pipeline = format!(
@@ -39,11 +30,7 @@ fn jpegs(dir: &Path) -> Option<Vec<PathBuf>> {
 }
 
 fn stream(files: &[PathBuf], no_length: bool) {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = common::free_tcp_port();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/mjpeg_server.py");
     let mut cmd = Command::new("python3");
     cmd.arg(script).args([

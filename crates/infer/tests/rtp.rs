@@ -4,39 +4,23 @@
 //! pattern=smpte75) in BT.601 studio range, Y = 16 + 219 · 0.75 · (0.299 R + 0.587 G + 0.114 B):
 //! white 180, yellow 162, cyan 131, green 112, magenta 84, red 65, blue 35.
 
+mod common;
+
 use deepfly_infer::fly::{FrameSource, SourceError};
 use deepfly_infer::rtp::RtpSource;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-fn have_gstreamer() -> bool {
-    let ok = Command::new("gst-inspect-1.0")
-        .args(["openh264enc"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI must have GStreamer with openh264enc (make test installs it)"
-        );
-        eprintln!(
-            "skipping: gst-launch-1.0 with openh264enc is not installed (make test installs it)"
-        );
-    }
-    ok
-}
-
 #[test]
 fn gstreamer_h264_stream_decodes_to_the_bars_and_its_end_is_detected() {
-    if !have_gstreamer() {
+    if !common::have(
+        "gst-inspect-1.0",
+        &["openh264enc"],
+        "GStreamer with openh264enc",
+    ) {
         return;
     }
-    let port = {
-        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-        s.local_addr().unwrap().port()
-    };
+    let port = common::free_udp_port();
     let mut src = RtpSource::bind(&format!("127.0.0.1:{port}")).unwrap();
     // A small MTU, so the pictures (a few kB of bars) travel as FU-A fragments too.
     let pipeline = format!(

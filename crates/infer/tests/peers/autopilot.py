@@ -23,6 +23,7 @@ import time
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
+from pointmass import PointMass  # noqa: E402
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--port", type=int, required=True)
@@ -44,9 +45,8 @@ COPTER_GUIDED = 4
 
 t0 = time.monotonic()
 now = lambda: time.monotonic() - t0  # noqa: E731
-pos = [0.0, 0.0, 0.0]  # north, east, down
-vel = [0.0, 0.0, 0.0]
-yaw = 0.0
+body = PointMass()
+pos, vel, yaw = body.pos, body.vel, body.yaw
 armed = False
 mode = 0
 target = None  # (n, e, d, yaw)
@@ -162,25 +162,15 @@ while now() < args.duration:
             mode = 0
             target = None
 
-    # A point mass flying to the target.
     dt = 0.02
     if landing and armed:
-        vel = [0.0, 0.0, 1.0]
-        pos[2] = min(0.0, pos[2] + 1.0 * dt)
-        if pos[2] >= 0.0:
+        if body.descend(dt):
             armed, landing, landed_at = False, False, t
-            vel = [0.0, 0.0, 0.0]
     elif armed and target is not None and (in_control() or takeoff_alt is not None):
-        step = [target[i] - pos[i] for i in range(3)]
-        d = math.sqrt(sum(s * s for s in step))
-        v = min(1.5, 2.0 * d)
-        vel = [v * s / d if d > 1e-9 else 0.0 for s in step]
-        for i in range(3):
-            pos[i] += vel[i] * dt
-        dy = (target[3] - yaw + math.pi) % (2 * math.pi) - math.pi
-        yaw += max(-math.radians(120) * dt, min(math.radians(120) * dt, dy))
+        body.fly_to(target, dt)
     else:
-        vel = [0.0, 0.0, 0.0]
+        body.hold()
+    pos, vel, yaw = body.pos, body.vel, body.yaw
 
     if silence_at is None and t - last_hb >= 1.0:
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)

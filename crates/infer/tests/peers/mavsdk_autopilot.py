@@ -13,7 +13,6 @@ writes what MAVSDK saw, and its own verdicts, as JSON.
 
 import argparse
 import json
-import math
 import os
 import threading
 import time
@@ -28,6 +27,7 @@ from mavsdk.plugins.mavlink_direct_server.mavlink_direct_server import (
     MavlinkDirectServer,
     MavlinkMessage,
 )
+from pointmass import PointMass
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--port", type=int, required=True)
@@ -46,7 +46,8 @@ t0 = time.monotonic()
 now = lambda: time.monotonic() - t0  # noqa: E731
 lock = threading.Lock()
 state = dict(armed=False, mode=None, landing=False, landed_at=None, target=None)
-pos, vel, yaw = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.0
+body = PointMass()
+pos, vel, yaw = body.pos, body.vel, body.yaw
 heartbeats, setpoints, arms, modes, lands = [], [], [], [], []
 verdicts = [f"connection: {result}"]
 
@@ -115,24 +116,15 @@ while now() < args.duration:
         armed, landing, target = state["armed"], state["landing"], state["target"]
         flying = state["mode"] == "OFFBOARD"
     if landing and armed:
-        pos[2] = min(0.0, pos[2] + 1.0 * dt)
-        vel = [0.0, 0.0, 1.0]
-        if pos[2] >= 0.0:
+        if body.descend(dt):
             with lock:
                 state["armed"], state["landing"], state["landed_at"] = False, False, now()
                 action.set_armed_state(False)
-            vel = [0.0, 0.0, 0.0]
     elif armed and flying and target is not None:
-        step = [target[i] - pos[i] for i in range(3)]
-        d = math.sqrt(sum(s * s for s in step))
-        v = min(1.5, 2.0 * d)
-        vel = [v * s / d if d > 1e-9 else 0.0 for s in step]
-        for i in range(3):
-            pos[i] += vel[i] * dt
-        dy = (target[3] - yaw + math.pi) % (2 * math.pi) - math.pi
-        yaw += max(-math.radians(120) * dt, min(math.radians(120) * dt, dy))
+        body.fly_to(target, dt)
     else:
-        vel = [0.0, 0.0, 0.0]
+        body.hold()
+    pos, vel, yaw = body.pos, body.vel, body.yaw
     t = now()
     if t - last_tel >= 0.05:
         ms = int(t * 1000)

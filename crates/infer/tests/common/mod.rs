@@ -1,0 +1,35 @@
+//! What the loopback tests with third-party peers share: free ports, and the rule for a peer
+//! that is not installed (skip with a notice here; under CI=true, fail — `make test` installs
+//! every peer).
+
+#![allow(dead_code)] // each test file uses part of it
+
+use std::process::{Command, Stdio};
+
+pub fn free_udp_port() -> u16 {
+    let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    s.local_addr().unwrap().port()
+}
+
+pub fn free_tcp_port() -> u16 {
+    let s = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    s.local_addr().unwrap().port()
+}
+
+/// Whether `program args` runs and succeeds; `what` names the peer in the notice.
+pub fn have(program: &str, args: &[&str], what: &str) -> bool {
+    let ok = Command::new(program)
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must have {what} (make test installs it)"
+        );
+        eprintln!("skipping: {what} is not installed (make test installs it)");
+    }
+    ok
+}
