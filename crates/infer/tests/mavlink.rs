@@ -452,3 +452,36 @@ fn a_refused_arm_request_is_an_error_naming_the_command() {
         "{text}"
     );
 }
+
+#[test]
+fn an_unanswered_arm_request_is_sent_again() {
+    let Some(peer) = peer(&["--ignore-first-arm"]) else {
+        return;
+    };
+    let mut link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg())
+        .expect("the second try is answered");
+    link.execute(&Command::Land).unwrap();
+    let r = peer.report();
+    let arms: Vec<&Value> = r["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["command"] == 400)
+        .collect();
+    // Two tries, confirmation 0 then 1, a second apart (ack_timeout_s).
+    assert_eq!(arms.len(), 2, "{}", r["commands"]);
+    assert_eq!(
+        (
+            arms[0]["confirmation"].as_i64(),
+            arms[1]["confirmation"].as_i64()
+        ),
+        (Some(0), Some(1))
+    );
+    let gap = arms[1]["t"].as_f64().unwrap() - arms[0]["t"].as_f64().unwrap();
+    assert!((0.9..1.5).contains(&gap), "{gap}");
+    assert!(
+        link.events()
+            .iter()
+            .any(|e| e.contains("no answer (try 1 of 3)"))
+    );
+}

@@ -12,7 +12,8 @@ message dfinfer sends; at the end the peer writes what it saw and its own verdic
 --silence-after-leg S: S seconds after a target more than 1 m away appears (a leg), stop
 sending heartbeats (telemetry goes on), to test dfinfer's failsafe;
 --silence-telemetry-after-leg S: the same for LOCAL_POSITION_NED and ATTITUDE (heartbeats go
-on); --deny-arm: refuse the arm request (MAV_RESULT_DENIED).
+on); --deny-arm: refuse the arm request (MAV_RESULT_DENIED); --ignore-first-arm: leave the
+first arm request unanswered (a lost message), answer the next.
 """
 
 import argparse
@@ -32,6 +33,7 @@ ap.add_argument("--firmware", default="px4", choices=["px4", "ardupilot"])
 ap.add_argument("--silence-after-leg", type=float, default=None)
 ap.add_argument("--silence-telemetry-after-leg", type=float, default=None)
 ap.add_argument("--deny-arm", action="store_true")
+ap.add_argument("--ignore-first-arm", action="store_true")
 ap.add_argument("--duration", type=float, default=60.0)
 args = ap.parse_args()
 
@@ -56,6 +58,7 @@ takeoff_alt = None
 heartbeats, setpoints, commands = [], [], []
 verdicts = []
 silence_at = None
+ignored_arm = False
 tel_silence_at = None
 leg_seen_at = None
 last_hb = last_tel = -1.0
@@ -126,6 +129,9 @@ while now() < args.duration:
                 if args.deny_arm:
                     verdicts.append("arm request denied (as told)")
                     ack(c, mav.MAV_RESULT_DENIED)
+                elif args.ignore_first_arm and not ignored_arm:
+                    ignored_arm = True
+                    verdicts.append("first arm request left unanswered (as told)")
                 else:
                     armed = msg.param1 == 1.0
                     ack(c, mav.MAV_RESULT_ACCEPTED)
