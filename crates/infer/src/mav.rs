@@ -562,8 +562,12 @@ impl MavlinkLink {
         )
     }
 
+    /// Streams `t` from now on, its first message at once — not at the stream's next tick:
+    /// the capture-to-setpoint latency should not wait, and whatever comes next (a land
+    /// command after a hold) must find the vehicle holding.
     fn set_target(&self, t: NedTarget) {
         *self.shared.target.lock().expect("target") = Some(t);
+        self.shared.send_setpoint();
     }
 
     /// Sends a COMMAND_LONG once (`confirmation` counts the tries, from 0).
@@ -675,9 +679,6 @@ impl MavlinkLink {
     fn hold_lost(&self, why: String) -> LinkError {
         if let Some(p) = self.pose() {
             self.set_target(p);
-            // At once, not at the stream's next tick: whatever comes next (a land command)
-            // must find the vehicle holding.
-            self.shared.send_setpoint();
         }
         self.log(format!("link lost: {why}; holding"));
         LinkError::Lost(why)
@@ -686,8 +687,6 @@ impl MavlinkLink {
     /// Streams `t` until the vehicle is there and settled.
     fn go_to(&self, t: NedTarget, length_m: f64) -> Result<(), LinkError> {
         self.set_target(t);
-        // At once: the capture-to-setpoint latency should not wait for the stream's tick.
-        self.shared.send_setpoint();
         self.wait_arrival(&t, length_m)
     }
 

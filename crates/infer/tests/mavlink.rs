@@ -485,3 +485,41 @@ fn an_unanswered_arm_request_is_sent_again() {
             .any(|e| e.contains("no answer (try 1 of 3)"))
     );
 }
+
+#[test]
+fn a_leg_that_does_not_arrive_fails_and_holds() {
+    let Some(peer) = peer(&["--stuck-on-leg"]) else {
+        return;
+    };
+    // A 5 m leg may take 3.2 s + 5 m / 10 m/s = 3.7 s here (the 1.5 m climb 3.35 s: enough).
+    let cfg = MavlinkConfig {
+        move_margin_s: 3.2,
+        min_speed_mps: 10.0,
+        ..cfg()
+    };
+    let mut link =
+        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg).expect("connects");
+    let t = Instant::now();
+    let e = link
+        .execute(&Command::Leg {
+            forward_m: 5.0,
+            right_m: 0.0,
+            up_m: 0.0,
+            yaw_deg: 0.0,
+        })
+        .unwrap_err();
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    assert!(matches!(e, LinkError::Refused(_)), "{e}");
+    assert!(e.to_string().contains("not there after 4 s: 5.00 m"), "{e}");
+    link.execute(&Command::Land).unwrap();
+    let r = peer.report();
+    // The last target before landing is where the vehicle is (the hold), not 5 m on.
+    let land = r["land_command_at"].as_f64().unwrap();
+    let last = r["setpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .rfind(|s| s["t"].as_f64().unwrap() < land)
+        .unwrap();
+    assert!(last["x"].as_f64().unwrap().abs() < 0.1, "{last}");
+}

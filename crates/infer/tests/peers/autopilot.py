@@ -13,7 +13,8 @@ message dfinfer sends; at the end the peer writes what it saw and its own verdic
 sending heartbeats (telemetry goes on), to test dfinfer's failsafe;
 --silence-telemetry-after-leg S: the same for LOCAL_POSITION_NED and ATTITUDE (heartbeats go
 on); --deny-arm: refuse the arm request (MAV_RESULT_DENIED); --ignore-first-arm: leave the
-first arm request unanswered (a lost message), answer the next.
+first arm request unanswered (a lost message), answer the next; --stuck-on-leg: from the first
+leg on, the vehicle no longer moves (a controller that ignores the targets, a snagged drone).
 """
 
 import argparse
@@ -34,6 +35,7 @@ ap.add_argument("--silence-after-leg", type=float, default=None)
 ap.add_argument("--silence-telemetry-after-leg", type=float, default=None)
 ap.add_argument("--deny-arm", action="store_true")
 ap.add_argument("--ignore-first-arm", action="store_true")
+ap.add_argument("--stuck-on-leg", action="store_true")
 ap.add_argument("--duration", type=float, default=60.0)
 args = ap.parse_args()
 
@@ -172,6 +174,8 @@ while now() < args.duration:
     if landing and armed:
         if body.descend(dt):
             armed, landing, landed_at = False, False, t
+    elif args.stuck_on_leg and leg_seen_at is not None:
+        body.hold()
     elif armed and target is not None and (in_control() or takeoff_alt is not None):
         body.fly_to(target, dt)
     else:
