@@ -22,6 +22,8 @@ struct Peer {
     report: PathBuf,
     _dir: tempfile::TempDir,
     port: u16,
+    // Last field, dropped last: the next test's peer starts once this one is killed.
+    _serial: std::sync::MutexGuard<'static, ()>,
 }
 
 /// Starts the pymavlink peer, or None (with a notice) where pymavlink is missing outside CI.
@@ -30,6 +32,7 @@ fn peer(extra: &[&str]) -> Option<Peer> {
 }
 
 fn start_peer(module: &str, script: &str, extra: &[&str]) -> Option<Peer> {
+    let serial = common::serial();
     let import = format!("import {module}");
     if !common::have("python3", &["-c", &import], &format!("Python's {module}")) {
         return None;
@@ -55,6 +58,7 @@ fn start_peer(module: &str, script: &str, extra: &[&str]) -> Option<Peer> {
         report,
         _dir: dir,
         port,
+        _serial: serial,
     })
 }
 

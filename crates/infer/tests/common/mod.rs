@@ -5,6 +5,7 @@
 #![allow(dead_code)] // each test file uses part of it
 
 use std::process::{Command, Stdio};
+use std::sync::{Mutex, MutexGuard};
 
 pub fn free_udp_port() -> u16 {
     let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -32,4 +33,12 @@ pub fn have(program: &str, args: &[&str], what: &str) -> bool {
         eprintln!("skipping: {what} is not installed (make test installs it)");
     }
     ok
+}
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// One peer test at a time in a test binary: their timeouts are seconds, and several Python
+/// peers starting at once on a 2-core machine would eat into them.
+pub fn serial() -> MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
