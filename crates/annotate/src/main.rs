@@ -1,0 +1,113 @@
+//! dfannotate: label deepfly disparity maps in the browser.
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use deepfly_annotate::{Annotator, serve};
+use deepfly_core::convert::{self, LabelFormat};
+use deepfly_core::dataset::Dataset;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+#[derive(Parser)]
+#[command(
+    name = "dfannotate",
+    version,
+    about = "Box labelling of deepfly disparity maps in the browser"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Serve DATASET's labelling page (bound to 127.0.0.1 unless --host says otherwise).
+    Serve {
+        dataset: PathBuf,
+        #[arg(long, default_value_t = 8080)]
+        port: u16,
+        /// Address to listen on; 0.0.0.0 lets other machines label too (no authentication).
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+    },
+    /// Write the labelled and verified maps' labels as COCO, YOLO or VOC into DIR.
+    Export {
+        dataset: PathBuf,
+        #[arg(long)]
+        format: LabelFormat,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Read COCO, YOLO or VOC labels into DATASET (checked whole before anything is written).
+    Import {
+        dataset: PathBuf,
+        #[arg(long)]
+        format: LabelFormat,
+        #[arg(short, long)]
+        input: PathBuf,
+    },
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Cmd::Serve {
+            dataset,
+            port,
+            host,
+        } => {
+            let a = Annotator::open(&dataset)
+                .with_context(|| format!("opening {} for labelling", dataset.display()))?;
+            let address = format!("{host}:{port}");
+            println!(
+                "dfannotate: labelling {} at http://{address}/",
+                dataset.display()
+            );
+            serve(Arc::new(a), &address, 4).with_context(|| format!("serving on {address}"))?;
+        }
+        Cmd::Export {
+            dataset,
+            format,
+            output,
+        } => {
+            let ds = Dataset::open(&dataset)
+                .with_context(|| format!("opening {}", dataset.display()))?;
+            let s = convert::export(&ds, format, &output)
+                .with_context(|| format!("exporting {format} to {}", output.display()))?;
+            println!(
+                "exported {} maps ({} boxes) as {format} to {}; {} unlabelled maps left out",
+                s.maps,
+                s.boxes,
+                output.display(),
+                s.skipped_unlabelled
+            );
+        }
+        Cmd::Import {
+            dataset,
+            format,
+            input,
+        } => {
+            let mut ds = Dataset::open(&dataset)
+                .with_context(|| format!("opening {}", dataset.display()))?;
+            let s = convert::import(&mut ds, format, &input)
+                .with_context(|| format!("importing {format} labels from {}", input.display()))?;
+            println!(
+                "imported {format} labels into {}: {} written, {} unchanged",
+                dataset.display(),
+                s.written,
+                s.unchanged
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("dfannotate: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
