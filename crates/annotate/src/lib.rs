@@ -15,6 +15,9 @@
 
 use deepfly_core::boxes::{MAX_BOXES, sort_left_to_right};
 use deepfly_core::dataset::{CheckLevel, Dataset, Label, LabelState, valid_id};
+use deepfly_core::waypoint::Intrinsics;
+use deepfly_infer::net::Network;
+use deepfly_infer::pipeline::{Pipeline, Planner};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::Path;
@@ -31,6 +34,8 @@ pub const INDEX_HTML: &str = include_str!("index.html");
 pub enum AnnotateError {
     #[error("{0}")]
     Dataset(#[from] deepfly_core::dataset::DatasetError),
+    #[error("suggestions: {0}")]
+    Suggest(String),
     #[error("the dataset at {root} has {count} error(s) dfannotate cannot safely keep:\n{list}")]
     Broken {
         root: String,
@@ -109,10 +114,32 @@ pub fn version_of(bytes: Option<&[u8]>) -> String {
     format!("{h:016x}")
 }
 
+/// Where suggested boxes come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Suggest {
+    /// deepfly-sim's automatic labeller (§4.3's rules) on the map.
+    Auto,
+    /// A model exported by `dftrain export`, through deepfly-infer's lean runtime.
+    Model(std::path::PathBuf),
+}
+
+impl std::str::FromStr for Suggest {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(if s == "auto" {
+            Suggest::Auto
+        } else {
+            Suggest::Model(s.into())
+        })
+    }
+}
+
 /// A dataset being labelled.
 pub struct Annotator {
     ds: Mutex<Dataset>,
     name: String,
+    /// The planner that suggests boxes, and what it is.
+    suggest: Option<(Mutex<Pipeline>, String)>,
 }
 
 impl Annotator {
@@ -142,7 +169,27 @@ impl Annotator {
         Ok(Annotator {
             ds: Mutex::new(ds),
             name,
+            suggest: None,
         })
+    }
+
+    /// Suggests boxes from `s` (`GET /api/samples/ID/suggest`).
+    pub fn with_suggestions(mut self, s: &Suggest) -> Result<Annotator, AnnotateError> {
+        let err = |e: &dyn std::fmt::Display| AnnotateError::Suggest(e.to_string());
+        let (net, planner, what) = match s {
+            Suggest::Auto => (None, Planner::Labeller, "automatic labeller".to_string()),
+            Suggest::Model(p) => (
+                Some(Network::load(p).map_err(|e| {
+                    AnnotateError::Suggest(format!("loading {}: {e}", p.display()))
+                })?),
+                Planner::Network,
+                format!("model {}", p.display()),
+            ),
+        };
+        let p = Pipeline::new(net, planner, Intrinsics::BEBOP1, Default::default())
+            .map_err(|e| err(&e))?;
+        self.suggest = Some((Mutex::new(p), what));
+        Ok(self)
     }
 
     fn version(ds: &Dataset, id: &str) -> String {
@@ -177,10 +224,11 @@ impl Annotator {
             ("GET", ["api", "samples"]) => self.list(query),
             ("GET", ["api", "samples", id, "map.png"]) => self.map(id),
             ("GET", ["api", "samples", id, "label"]) => self.label(id),
+            ("GET", ["api", "samples", id, "suggest"]) => self.suggestion(id),
             ("PUT", ["api", "samples", id, "label"]) => self.save(id, r.body),
             // Known places, other methods.
             (_, [""] | ["api", "dataset"] | ["api", "samples"])
-            | (_, ["api", "samples", _, "map.png" | "label"]) => {
+            | (_, ["api", "samples", _, "map.png" | "label" | "suggest"]) => {
                 Reply::error(405, format!("{} {path}: not allowed", r.method))
             }
             _ => Reply::error(404, format!("{path}: not found")),
@@ -304,6 +352,35 @@ impl Annotator {
             200,
             json!({ "label": label, "version": Self::version(&ds, id) }),
         )
+    }
+
+    /// The suggested boxes for a map, left to right; the page draws them apart from the
+    /// human ones and adds only those accepted.
+    fn suggestion(&self, id: &str) -> Reply {
+        let Some((pipeline, what)) = &self.suggest else {
+            return Reply::error(
+                404,
+                "no suggestions: the server was started without --suggest",
+            );
+        };
+        let ds = self.ds.lock().expect("dataset");
+        let id = match self.known(&ds, id) {
+            Ok(id) => id,
+            Err(r) => return r,
+        };
+        let map = match ds.load_map(id) {
+            Ok(m) => m,
+            Err(e) => return Reply::error(500, e.to_string()),
+        };
+        drop(ds);
+        let mut times = Default::default();
+        match pipeline.lock().expect("pipeline").decide(&map, &mut times) {
+            Ok(d) => Reply::json(
+                200,
+                json!({ "source": what, "boxes": d.boxes, "order_ok": d.order.is_ok() }),
+            ),
+            Err(e) => Reply::error(500, format!("suggesting boxes for {id}: {e}")),
+        }
     }
 
     fn save(&self, id: &str, body: &[u8]) -> Reply {

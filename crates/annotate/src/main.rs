@@ -30,6 +30,9 @@ enum Cmd {
         /// Address to listen on; 0.0.0.0 lets other machines label too (no authentication).
         #[arg(long, default_value = "127.0.0.1")]
         host: String,
+        /// Suggest boxes: `auto` (the automatic labeller) or an exported MODEL.safetensors.
+        #[arg(long)]
+        suggest: Option<deepfly_annotate::Suggest>,
     },
     /// Write the labelled and verified maps' labels as COCO, YOLO or VOC into DIR.
     Export {
@@ -55,9 +58,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
             dataset,
             port,
             host,
+            suggest,
         } => {
-            let a = Annotator::open(&dataset)
+            let mut a = Annotator::open(&dataset)
                 .with_context(|| format!("opening {} for labelling", dataset.display()))?;
+            if let Some(s) = &suggest {
+                a = a.with_suggestions(s)?;
+            }
             let address = format!("{host}:{port}");
             println!(
                 "dfannotate: labelling {} at http://{address}/",

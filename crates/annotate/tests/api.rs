@@ -379,3 +379,46 @@ fn kill_9_during_a_burst_of_saves_leaves_every_label_whole() {
     // And the dataset still opens.
     Dataset::open(&root).unwrap();
 }
+
+/// Suggestions: the automatic labeller's boxes are exactly deepfly-sim's `auto_label` on the
+/// map (computed here independently); a model's come through the lean runtime; none without
+/// `--suggest`; a model that does not load is an error naming it.
+#[test]
+fn suggested_boxes() {
+    let dir = sample_copy();
+    let root = dir.path().join("sample");
+    let plain = Annotator::open(&root).unwrap();
+    assert_eq!(get(&plain, "/api/samples/000003/suggest").status, 404);
+    let auto = Annotator::open(&root)
+        .unwrap()
+        .with_suggestions(&deepfly_annotate::Suggest::Auto)
+        .unwrap();
+    let ds = Dataset::open(&root).unwrap();
+    for id in ["000003", "000007", "000012"] {
+        let r = get(&auto, &format!("/api/samples/{id}/suggest"));
+        assert_eq!(r.status, 200, "{}", r.value());
+        let map = ds.load_map(id).unwrap();
+        let want = deepfly_sim::auto_label(&map, &deepfly_sim::LabelConfig::default());
+        assert_eq!(
+            r.value()["boxes"],
+            serde_json::to_value(&want).unwrap(),
+            "{id}"
+        );
+    }
+    let model = Annotator::open(&root)
+        .unwrap()
+        .with_suggestions(&deepfly_annotate::Suggest::Model(
+            repo().join("models/demo.safetensors"),
+        ))
+        .unwrap();
+    let r = get(&model, "/api/samples/000003/suggest").value();
+    assert!(r["boxes"].as_array().unwrap().len() <= 3, "{r}");
+    assert!(r["source"].as_str().unwrap().contains("demo.safetensors"));
+    let e = Annotator::open(&root)
+        .unwrap()
+        .with_suggestions(&deepfly_annotate::Suggest::Model("nope.safetensors".into()))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("nope.safetensors"), "{e}");
+}
