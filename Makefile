@@ -30,13 +30,18 @@ fmt:
 clippy:
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
 
-# Peers of the loopback tests: pymavlink and MAVSDK (MAVLink autopilots), GStreamer with
-# openh264enc (an RTP/H.264 camera), Python's safetensors (reads exported weights).
-GST_PACKAGES = gstreamer1.0-tools gstreamer1.0-plugins-base gstreamer1.0-plugins-good gstreamer1.0-plugins-bad
+# What the tests drive on a fresh machine: pymavlink and MAVSDK (MAVLink autopilots),
+# GStreamer with openh264enc (an RTP/H.264 camera), Python's safetensors (reads exported
+# weights), Debian's chromium + playwright-core (dfannotate in a real browser). npm comes with
+# the machine's Node.js; Debian's own is installed only where there is none.
+APT_PACKAGES = gstreamer1.0-tools gstreamer1.0-plugins-base gstreamer1.0-plugins-good gstreamer1.0-plugins-bad chromium
 SUDO = $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+BROWSER_TEST = crates/annotate/tests/browser
 unit:
 	python3 -c "import safetensors, numpy, pymavlink, mavsdk" 2>/dev/null || python3 -m pip install --quiet safetensors numpy pymavlink mavsdk
-	gst-inspect-1.0 openh264enc >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(GST_PACKAGES) >/dev/null; }
+	{ gst-inspect-1.0 openh264enc && command -v chromium; } >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_PACKAGES) >/dev/null; }
+	command -v npm >/dev/null 2>&1 || DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends nodejs npm >/dev/null
+	test -d $(BROWSER_TEST)/node_modules/playwright-core || (cd $(BROWSER_TEST) && npm ci --silent --no-audit --no-fund)
 	$(CARGO) test --workspace --locked
 
 # Re-creates the checked-in sample (a test checks that this reproduces it byte for byte).
