@@ -143,10 +143,11 @@ pub struct Annotator {
 }
 
 impl Annotator {
-    /// Opens `root` after a check of its manifest, labels and image headers (images are
-    /// read when asked for); errors (not warnings) refuse, listed.
+    /// Opens `root` after a check of its manifest and labels (what a save could damage) —
+    /// images are read only when asked for, so 12,000 maps open in a moment; errors (not
+    /// warnings) refuse, listed.
     pub fn open(root: &Path) -> Result<Annotator, AnnotateError> {
-        let (ds, report) = Dataset::check(root, CheckLevel::Headers);
+        let (ds, report) = Dataset::check(root, CheckLevel::Labels);
         if report.errors() > 0 || ds.is_none() {
             let list = report
                 .problems

@@ -381,6 +381,9 @@ pub struct Example {
 /// How much `check` reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CheckLevel {
+    /// Manifest and labels, and that every map exists; no image or metadata is read: what a
+    /// labelling server needs to start on a large dataset (it serves the images as they are).
+    Labels,
     /// Manifest, labels and image headers (size, pixel format): fast, what `open` does.
     Headers,
     /// Also decodes every image completely, which finds truncated or corrupt files.
@@ -655,11 +658,16 @@ impl Dataset {
                         path: map,
                         kind: ProblemKind::MissingMap(id.clone()),
                     });
-                } else if usable_size && let Some(kind) = check_image(&map, size, false, level) {
+                } else if usable_size
+                    && level != CheckLevel::Labels
+                    && let Some(kind) = check_image(&map, size, false, level)
+                {
                     ps.push(Problem { path: map, kind });
                 }
                 let mpath = root.join("meta").join(format!("{id}.json"));
-                if let Some(kind) = check_meta(&mpath) {
+                if level != CheckLevel::Labels
+                    && let Some(kind) = check_meta(&mpath)
+                {
                     ps.push(Problem { path: mpath, kind });
                 }
                 if manifest.raw_disparity {
@@ -669,7 +677,10 @@ impl Dataset {
                             path: raw,
                             kind: ProblemKind::MissingRaw(id.clone()),
                         });
-                    } else if usable_size && let Some(kind) = check_image(&raw, size, true, level) {
+                    } else if usable_size
+                        && level != CheckLevel::Labels
+                        && let Some(kind) = check_image(&raw, size, true, level)
+                    {
                         ps.push(Problem { path: raw, kind });
                     }
                 }

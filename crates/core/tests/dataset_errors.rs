@@ -148,6 +148,10 @@ fn every_problem_is_listed_with_file_and_reason() {
     // The header-only check cannot see the truncation, but sees everything else.
     let (_, quick) = Dataset::check(root, CheckLevel::Headers);
     assert_eq!(quick.errors(), 8);
+    // Labels only: no image is read, so the wrong size (s1) and the RGB map (s7) go unseen
+    // too; the label errors and the missing map remain: 8 - 2 = 6.
+    let (_, labels) = Dataset::check(root, CheckLevel::Labels);
+    assert_eq!(labels.errors(), 6);
 
     // open() refuses, listing all errors in its message.
     let err = Dataset::open(root).unwrap_err();
