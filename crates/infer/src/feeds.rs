@@ -103,6 +103,10 @@ pub fn multipart_boundary(content_type: &str) -> Option<String> {
     })
 }
 
+/// The largest part (one JPEG) or header line accepted from a stream: a server that sends
+/// more without a boundary is broken, and is not allowed to fill the memory.
+pub const MAX_PART: usize = 16 << 20;
+
 /// Reads the parts of a multipart/x-mixed-replace body: each part's bytes, by its
 /// Content-Length when it has one, else up to the next delimiter line.
 pub struct MultipartReader<R: Read> {
@@ -122,6 +126,12 @@ impl<R: Read> MultipartReader<R> {
 
     /// Reads more; false at the end of the stream.
     fn fill(&mut self) -> std::io::Result<bool> {
+        if self.buf.len() > MAX_PART {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("over {MAX_PART} bytes without a part boundary"),
+            ));
+        }
         let mut chunk = [0u8; 16384];
         let n = self.r.read(&mut chunk)?;
         self.buf.extend_from_slice(&chunk[..n]);
@@ -129,14 +139,18 @@ impl<R: Read> MultipartReader<R> {
     }
 
     fn line(&mut self) -> std::io::Result<Option<Vec<u8>>> {
+        // Only the bytes not looked at yet are searched: a long line costs its length once.
+        let mut from = 0;
         loop {
-            if let Some(i) = self.buf.iter().position(|&b| b == b'\n') {
+            if let Some(i) = self.buf[from..].iter().position(|&b| b == b'\n') {
+                let i = from + i;
                 let mut l: Vec<u8> = self.buf.drain(..=i).collect();
                 while l.last().is_some_and(|b| *b == b'\n' || *b == b'\r') {
                     l.pop();
                 }
                 return Ok(Some(l));
             }
+            from = self.buf.len();
             if !self.fill()? {
                 return Ok(None);
             }
@@ -173,6 +187,12 @@ impl<R: Read> MultipartReader<R> {
             }
         }
         if let Some(n) = length {
+            if n > MAX_PART {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("a part of {n} bytes (at most {MAX_PART})"),
+                ));
+            }
             while self.buf.len() < n {
                 if !self.fill()? {
                     return Err(std::io::ErrorKind::UnexpectedEof.into());
@@ -444,6 +464,16 @@ mod tests {
         // A stream cut inside a part of known length is an error, not a short frame.
         let cut = b"--b\r\nContent-Length: 10\r\n\r\nabc";
         assert!(MultipartReader::new(&cut[..], "b").next_part().is_err());
+        // A part announced too big, or an endless stream without a boundary: errors, bounded.
+        let huge = format!("--b\r\nContent-Length: {}\r\n\r\n", MAX_PART + 1);
+        assert!(
+            MultipartReader::new(huge.as_bytes(), "b")
+                .next_part()
+                .is_err()
+        );
+        let endless = std::io::repeat(b'x');
+        let e = MultipartReader::new(endless, "b").next_part().unwrap_err();
+        assert!(e.to_string().contains("without a part boundary"), "{e}");
     }
 
     #[test]
@@ -468,11 +498,10 @@ mod tests {
             let tmp = d.join(".x.png.tmp");
             img.save_with_format(&tmp, image::ImageFormat::Png).unwrap();
             std::fs::rename(&tmp, d.join(format!("{t:.3}.png"))).unwrap();
-            t
         });
         let before = clock::now_s();
         let f = src.grab().unwrap();
-        let t = writer.join().unwrap();
+        writer.join().unwrap();
         assert_eq!(
             f.image.get_pixel(0, 0)[0],
             200,
@@ -484,7 +513,6 @@ mod tests {
             "{} {before}",
             f.time_s
         );
-        let _ = t;
         // Nothing newer comes: a clear error naming the folder.
         src.frame_timeout_s = 0.3;
         let e = src.grab().unwrap_err().to_string();
