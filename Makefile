@@ -40,7 +40,7 @@ BROWSER_TEST = crates/annotate/tests/browser
 unit:
 	python3 -c "import safetensors, numpy, pymavlink, mavsdk" 2>/dev/null || python3 -m pip install --quiet safetensors numpy pymavlink mavsdk
 	{ gst-inspect-1.0 openh264enc && command -v chromium; } >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_PACKAGES) >/dev/null; }
-	command -v npm >/dev/null 2>&1 || DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends nodejs npm >/dev/null
+	command -v npm >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends nodejs npm >/dev/null; }
 	test -d $(BROWSER_TEST)/node_modules/playwright-core || (cd $(BROWSER_TEST) && npm ci --silent --no-audit --no-fund)
 	$(CARGO) test --workspace --locked
 
