@@ -3,6 +3,7 @@
 //! motion (a wrong accepted estimate is worse than a rejection).
 //!
 //! `cargo run --release -p deepfly-sim --example rectify_light -- [COUNT] [SEED] [JSON overrides]`
+//! (`WRONG=1` prints every accepted estimate more than 10° off the true motion).
 
 use deepfly_sim::Lighting;
 use deepfly_sim::synth::{LightingMix, SynthConfig, scene};
@@ -59,6 +60,12 @@ fn main() {
                     errs.push(deg);
                     if deg > 10.0 {
                         wrong += 1;
+                        if std::env::var_os("WRONG").is_some() {
+                            eprintln!(
+                                "{} #{i}: {deg:.1} deg off, true {t:?}, {est:?}",
+                                light.name()
+                            );
+                        }
                     }
                     ok += 1;
                 }

@@ -10,6 +10,7 @@
 pub mod band;
 pub mod census;
 pub mod eval;
+pub mod features;
 pub mod post;
 pub mod rectify;
 pub mod refine;

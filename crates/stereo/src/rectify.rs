@@ -3,8 +3,8 @@
 //! rotates a little. The relative motion is estimated from the images themselves and both
 //! frames are warped so that epipolar lines become rows.
 //!
-//! 1. FAST-9 corners (imageproc), the strongest per grid cell so they cover the frame;
-//! 2. BRIEF-256 descriptors (imageproc) with fixed, seeded test pairs, matched by Hamming
+//! 1. FAST-9 corners (module `features`), the strongest per grid cell so they cover the frame;
+//! 2. BRIEF-256 descriptors (module `features`) with fixed, seeded test pairs, matched by Hamming
 //!    distance within a window around the same row, with a ratio test and a cross-check;
 //! 3. the essential matrix by the normalised 8-point algorithm inside RANSAC (Sampson error in
 //!    pixels), re-fitted on the inliers; decomposed into rotation and translation direction,
@@ -16,12 +16,11 @@
 //! can reject a failed manoeuvre — what the paper needed ORB-SLAM for. Pairs that cannot be
 //! rectified give a typed error, never a map.
 
+use crate::features;
 use deepfly_core::FrameSize;
 use deepfly_core::waypoint::Intrinsics;
+use features::Feature;
 use image::GrayImage;
-use imageproc::binary_descriptors::BinaryDescriptor;
-use imageproc::binary_descriptors::brief::{BriefDescriptor, TestPair, brief};
-use imageproc::point::Point;
 use nalgebra::{Matrix3, SMatrix, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -155,81 +154,96 @@ struct Match {
     b: (f64, f64),
 }
 
+/// Smallest distance of a feature from the border: the BRIEF patch (31x31, its test points
+/// up to 16 px from the keypoint) stays inside.
+const MARGIN: usize = 17;
+
 /// BRIEF test pairs from a seeded Gaussian (sigma 6.6 px in the 31x31 patch, as imageproc's
-/// own generator), so descriptors are the same on every run.
-fn test_pairs(seed: u64) -> Vec<TestPair> {
+/// own generator), so descriptors are the same on every run; as offsets from the keypoint,
+/// in imageproc's convention (patch coordinate − 14).
+fn test_pairs(seed: u64) -> [[(i32, i32); 2]; 256] {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xB41E_F000);
     let mut gauss = || loop {
         // Box-Muller.
         let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
         let v = 16.0 + 6.6 * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
         if (0.0..31.0).contains(&v) {
-            return v as u32;
+            return v as i32 - 14;
         }
     };
-    (0..256)
-        .map(|_| TestPair {
-            p0: Point::new(gauss(), gauss()),
-            p1: Point::new(gauss(), gauss()),
+    std::array::from_fn(|_| {
+        let p0 = (gauss(), gauss());
+        [p0, (gauss(), gauss())]
+    })
+}
+
+/// The strongest FAST-9 corner per grid cell, away from the BRIEF patch border; a cell with no
+/// corner at `fast_threshold` takes its strongest at `fast_min_threshold`. Ties go to the
+/// first in raster order. Rows of cells run in parallel.
+fn corners(img: &GrayImage, cfg: &RectifyConfig) -> Vec<(u32, u32)> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let margin = MARGIN;
+    let cell = cfg.grid_cell.max(4) as usize;
+    let gw = w.div_ceil(cell);
+    // A corner's FAST score is the largest threshold at which it is still a corner, so the
+    // strongest corner of a cell at the lower threshold is its strongest at `fast_threshold`
+    // whenever it has one there: one pass serves both.
+    let threshold = cfg.fast_min_threshold.min(cfg.fast_threshold);
+    let px = img.as_raw();
+    let (x0, x1) = (margin, w.saturating_sub(margin));
+    if x1 <= x0 || h <= 2 * margin {
+        return Vec::new();
+    }
+    (0..h.div_ceil(cell))
+        .into_par_iter()
+        .flat_map_iter(|gy| {
+            let mut best: Vec<Option<(u8, u32, u32)>> = vec![None; gw];
+            let mut m = vec![0u8; w];
+            for y in (gy * cell).max(margin)..((gy + 1) * cell).min(h - margin) {
+                features::row_arc_minima(px, w, y, x0, x1, &mut m);
+                for x in x0..x1 {
+                    // Arc minimum m: a corner at thresholds below m, score m − 1.
+                    if m[x] > threshold {
+                        let (s, b) = (m[x] - 1, &mut best[x / cell]);
+                        if b.is_none_or(|(bs, _, _)| s > bs) {
+                            *b = Some((s, x as u32, y as u32));
+                        }
+                    }
+                }
+            }
+            best.into_iter().flatten().map(|(_, x, y)| (x, y))
         })
         .collect()
 }
 
-/// The strongest FAST-9 corner per grid cell, away from the BRIEF patch border; a cell with no
-/// corner at `fast_threshold` takes its strongest at `fast_min_threshold`.
-fn features(img: &GrayImage, cfg: &RectifyConfig) -> Vec<Point<u32>> {
-    let (w, h) = img.dimensions();
-    let margin = 17;
-    let cell = cfg.grid_cell.max(4);
-    let (gw, gh) = (w.div_ceil(cell) as usize, h.div_ceil(cell) as usize);
-    let mut best: Vec<Option<(f32, Point<u32>)>> = vec![None; gw * gh];
-    // A corner's FAST score is the largest threshold at which it is still a corner, so the
-    // strongest corner of a cell at the lower threshold is its strongest at `fast_threshold`
-    // whenever it has one there: one pass serves both (faster, measured, than a pass at the
-    // high threshold and another over the empty cells).
-    let threshold = cfg.fast_min_threshold.min(cfg.fast_threshold);
-    for c in imageproc::corners::corners_fast9(img, threshold) {
-        if c.x < margin || c.y < margin || c.x + margin >= w || c.y + margin >= h {
-            continue;
-        }
-        let k = (c.y / cell) as usize * gw + (c.x / cell) as usize;
-        if best[k].is_none_or(|(s, _)| c.score > s) {
-            best[k] = Some((c.score, Point::new(c.x, c.y)));
-        }
-    }
-    best.into_iter().flatten().map(|(_, p)| p).collect()
-}
-
-// imageproc takes the pairs as `Option<&Vec<_>>`.
-#[allow(clippy::ptr_arg)]
-fn describe(img: &GrayImage, pts: &[Point<u32>], pairs: &Vec<TestPair>) -> Vec<BriefDescriptor> {
-    brief(img, pts, 256, Some(pairs))
-        .map(|(d, _)| d)
-        .unwrap_or_default()
+/// Corners and their BRIEF descriptors.
+fn detect(img: &GrayImage, cfg: &RectifyConfig, tests: &[[(i32, i32); 2]; 256]) -> Vec<Feature> {
+    let (pts, means) = rayon::join(|| corners(img, cfg), || features::box5_means(img));
+    features::describe(&means, img.width() as usize, &pts, tests)
 }
 
 /// Cross-checked ratio-test matches within the search window.
 fn match_features(
-    da: &[BriefDescriptor],
-    db: &[BriefDescriptor],
+    da: &[Feature],
+    db: &[Feature],
     size: FrameSize,
     cfg: &RectifyConfig,
 ) -> Vec<Match> {
     let (max_dy, max_dx) = (cfg.max_row_shift * size.h(), cfg.max_col_shift * size.w());
     // Each side's descriptors by row, so a search visits only the rows within reach.
-    let by_row = |d: &[BriefDescriptor]| -> (Vec<usize>, Vec<f32>) {
+    let by_row = |d: &[Feature]| -> (Vec<usize>, Vec<f32>) {
         let mut order: Vec<usize> = (0..d.len()).collect();
-        order.sort_by_key(|&i| (d[i].corner.y, i));
-        let ys = order.iter().map(|&i| d[i].corner.y as f32).collect();
+        order.sort_by_key(|&i| (d[i].y, i));
+        let ys = order.iter().map(|&i| d[i].y as f32).collect();
         (order, ys)
     };
     let (ra, rb) = (by_row(da), by_row(db));
     // The nearest descriptor (lowest index on ties) and the second-nearest distance.
-    let best = |from: &BriefDescriptor,
-                to: &[BriefDescriptor],
+    let best = |from: &Feature,
+                to: &[Feature],
                 (order, ys): &(Vec<usize>, Vec<f32>)|
      -> Option<(usize, u32, u32)> {
-        let (fx, fy) = (from.corner.x as f32, from.corner.y as f32);
+        let (fx, fy) = (from.x as f32, from.y as f32);
         let first = ys.partition_point(|&y| y < fy - max_dy);
         let mut b = (usize::MAX, u32::MAX, u32::MAX);
         for (&j, &y) in order[first..].iter().zip(&ys[first..]) {
@@ -237,10 +251,10 @@ fn match_features(
                 break;
             }
             let d = &to[j];
-            if (d.corner.x as f32 - fx).abs() > max_dx {
+            if (d.x as f32 - fx).abs() > max_dx {
                 continue;
             }
-            let h = from.hamming_distance(d);
+            let h = from.hamming(d);
             if h < b.1 || (h == b.1 && j < b.0) {
                 b = (j, h, b.1);
             } else if h < b.2 {
@@ -258,8 +272,8 @@ fn match_features(
             }
             let (back, _, _) = best(&db[j], da, &ra)?;
             (back == i).then(|| Match {
-                a: (a.corner.x as f64, a.corner.y as f64),
-                b: (db[j].corner.x as f64, db[j].corner.y as f64),
+                a: (a.x as f64, a.y as f64),
+                b: (db[j].x as f64, db[j].y as f64),
             })
         })
         .collect()
@@ -566,8 +580,7 @@ pub fn feature_matches(
 ) -> Vec<((f64, f64), (f64, f64))> {
     let pairs_t = test_pairs(cfg.seed);
     let size = FrameSize::new(a.width(), a.height());
-    let (fa, fb) = rayon::join(|| features(a, cfg), || features(b, cfg));
-    let (da, db) = rayon::join(|| describe(a, &fa, &pairs_t), || describe(b, &fb, &pairs_t));
+    let (da, db) = rayon::join(|| detect(a, cfg, &pairs_t), || detect(b, cfg, &pairs_t));
     refine(a, b, match_features(&da, &db, size, cfg))
         .into_iter()
         .map(|m| (m.a, m.b))
@@ -603,8 +616,7 @@ pub fn estimate(
     }
     let k = k.scaled_to(sa);
     let pairs_t = test_pairs(cfg.seed);
-    let (fa, fb) = rayon::join(|| features(a, cfg), || features(b, cfg));
-    let (da, db) = rayon::join(|| describe(a, &fa, &pairs_t), || describe(b, &fb, &pairs_t));
+    let (da, db) = rayon::join(|| detect(a, cfg, &pairs_t), || detect(b, cfg, &pairs_t));
     let matches = refine(a, b, match_features(&da, &db, sa, cfg));
     if matches.len() < cfg.min_inliers.max(8) {
         return Err(RectifyError::TooFewMatches {
@@ -711,9 +723,12 @@ pub fn estimate(
             starts.push(rt);
         }
     }
+    // The two starts on two threads (collected in order, so ties go as before: to the last).
     let (r, t, inl) = starts
-        .into_iter()
+        .into_par_iter()
         .map(|(r, t)| anneal(r, t))
+        .collect::<Vec<_>>()
+        .into_iter()
         .max_by_key(|(_, _, ids)| ids.len())
         .expect("at least the prior");
     if inl.len() < cfg.min_inliers || (inl.len() as f64) < cfg.min_inlier_ratio * norm.len() as f64
@@ -873,6 +888,86 @@ pub fn rectify(
 mod tests {
     use super::*;
 
+    /// The corners and descriptors imageproc 0.25 gives (what the rectifier used before
+    /// module `features`): the strongest `corners_fast9` corner per cell and `brief` with the
+    /// same test pairs.
+    fn imageproc_features(img: &GrayImage, cfg: &RectifyConfig) -> Vec<BriefLike> {
+        use imageproc::binary_descriptors::BinaryDescriptor;
+        use imageproc::binary_descriptors::brief::{TestPair, brief};
+        use imageproc::point::Point;
+        let (w, h) = img.dimensions();
+        let (cell, m) = (cfg.grid_cell, MARGIN as u32);
+        let gw = w.div_ceil(cell) as usize;
+        let mut best: Vec<Option<(f32, u32, u32)>> = vec![None; gw * h.div_ceil(cell) as usize];
+        for c in imageproc::corners::corners_fast9(img, cfg.fast_min_threshold) {
+            if c.x < m || c.y < m || c.x + m >= w || c.y + m >= h {
+                continue;
+            }
+            let k = (c.y / cell) as usize * gw + (c.x / cell) as usize;
+            if best[k].is_none_or(|(s, _, _)| c.score > s) {
+                best[k] = Some((c.score, c.x, c.y));
+            }
+        }
+        let pts: Vec<Point<u32>> = best
+            .into_iter()
+            .flatten()
+            .map(|(_, x, y)| Point::new(x, y))
+            .collect();
+        let tp = |(x, y): (i32, i32)| Point::new((x + 14) as u32, (y + 14) as u32);
+        let pairs: Vec<TestPair> = test_pairs(cfg.seed)
+            .iter()
+            .map(|[a, b]| TestPair {
+                p0: tp(*a),
+                p1: tp(*b),
+            })
+            .collect();
+        let (d, _) = brief(img, &pts, 256, Some(&pairs)).expect("inside the margin");
+        d.iter()
+            .map(|x| BriefLike {
+                at: (x.corner.x, x.corner.y),
+                dist: d.iter().map(|y| x.hamming_distance(y)).collect(),
+            })
+            .collect()
+    }
+
+    /// A corner and its Hamming distance to every corner of the image.
+    #[derive(Debug, PartialEq)]
+    struct BriefLike {
+        at: (u32, u32),
+        dist: Vec<u32>,
+    }
+
+    #[test]
+    fn features_equal_imageprocs_corners_and_descriptors() {
+        // Rendered-like frames: smooth value noise with edges and flat patches, and the two
+        // contrasts below (the lower threshold's cells).
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let coarse: Vec<u8> = (0..41 * 25).map(|_| rng.random()).collect();
+        let smooth = GrayImage::from_fn(320, 190, |x, y| {
+            let (cx, cy) = (x / 8, y / 8);
+            let (fx, fy) = ((x % 8) as f32 / 8.0, (y % 8) as f32 / 8.0);
+            let at = |i: u32, j: u32| coarse[(j * 41 + i) as usize] as f32;
+            let top = at(cx, cy) * (1.0 - fx) + at(cx + 1, cy) * fx;
+            let bottom = at(cx, cy + 1) * (1.0 - fx) + at(cx + 1, cy + 1) * fx;
+            let v = top * (1.0 - fy) + bottom * fy;
+            image::Luma([if x > 250 && y < 60 { 128 } else { v as u8 }])
+        });
+        let cfg = RectifyConfig::default();
+        for img in [smooth, two_contrast_image(200, 120)] {
+            let ours = detect(&img, &cfg, &test_pairs(cfg.seed));
+            let want = imageproc_features(&img, &cfg);
+            assert!(want.len() > 100, "{} corners to compare", want.len());
+            let got: Vec<BriefLike> = ours
+                .iter()
+                .map(|x| BriefLike {
+                    at: (x.x, x.y),
+                    dist: ours.iter().map(|y| x.hamming(y)).collect(),
+                })
+                .collect();
+            assert_eq!(got, want);
+        }
+    }
+
     /// Blocky random texture: high contrast (0..255) on the left half, ±8 grey levels around
     /// mid-grey on the right half, as a dim or backlit obstacle would look.
     fn two_contrast_image(w: u32, h: u32) -> GrayImage {
@@ -890,8 +985,8 @@ mod tests {
     fn empty_cells_take_weaker_corners_and_the_others_keep_theirs() {
         let img = two_contrast_image(200, 120);
         let cfg = RectifyConfig::default();
-        let both = features(&img, &cfg);
-        let strict = features(
+        let both = corners(&img, &cfg);
+        let strict = corners(
             &img,
             &RectifyConfig {
                 fast_min_threshold: 20,
@@ -900,7 +995,7 @@ mod tests {
         );
         // The ±8 half has no corner at threshold 20; at 7, most of its cells (10 px cells
         // inside the 17 px margin: columns 100..183, rows 17..103, 81 cells) have one.
-        let right = |v: &[Point<u32>]| v.iter().filter(|p| p.x >= 103).count();
+        let right = |v: &[(u32, u32)]| v.iter().filter(|p| p.0 >= 103).count();
         assert_eq!(right(&strict), 0);
         assert!(
             right(&both) >= 50,
@@ -908,7 +1003,7 @@ mod tests {
             right(&both)
         );
         // A cell that has a corner at 20 keeps the same one.
-        let cell = |p: &Point<u32>| (p.x / cfg.grid_cell, p.y / cfg.grid_cell);
+        let cell = |p: &(u32, u32)| (p.0 / cfg.grid_cell, p.1 / cfg.grid_cell);
         assert!(
             strict.len() >= 50,
             "{} corners on the bright half",
