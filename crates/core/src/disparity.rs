@@ -253,8 +253,51 @@ pub fn percentile(values: &mut [f32], p: f32) -> Option<f32> {
 /// The disparity that maps to 255 for this map: the configured percentile of valid values.
 /// `None` when no pixel has an estimate.
 pub fn normalisation_scale(map: &DisparityMap, cfg: &NormaliseConfig) -> Option<f32> {
-    let mut valid: Vec<f32> = map.data.iter().copied().filter(|&d| is_valid(d)).collect();
-    percentile(&mut valid, cfg.high_percentile)
+    // Radix select, the same value as `percentile` on the valid values: valid values are
+    // finite and >= 0, so their bit patterns sort as they do (−0.0, the one exception, goes
+    // with +0.0 into bucket 0, where `total_cmp` orders the two as `percentile` does). One
+    // pass counts the values per bucket of the top 16 bits, a second collects the bucket that
+    // holds the rank — a 640x368 map in about a tenth of the time of a full selection.
+    let key = |d: f32| (d.to_bits() & 0x7FFF_FFFF) >> 16;
+    let mut hist = vec![0u32; 1 << 15];
+    let mut n = 0usize;
+    for &d in &map.data {
+        if is_valid(d) {
+            hist[key(d) as usize] += 1;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return None;
+    }
+    let rank = ((cfg.high_percentile as f64 / 100.0) * n as f64)
+        .ceil()
+        .clamp(1.0, n as f64) as usize;
+    let (mut below, mut bucket) = (0usize, 0u32);
+    for (b, &c) in hist.iter().enumerate() {
+        if below + c as usize >= rank {
+            bucket = b as u32;
+            break;
+        }
+        below += c as usize;
+    }
+    let mut inside: Vec<f32> = map
+        .data
+        .iter()
+        .copied()
+        .filter(|&d| is_valid(d) && key(d) == bucket)
+        .collect();
+    let (_, v, _) = inside.select_nth_unstable_by(rank - below - 1, f32::total_cmp);
+    Some(*v)
+}
+
+/// `v.round() as u8` for `v` in [0, 255] (half away from zero) without a call to libm's
+/// `roundf` per pixel (baseline x86-64 has no rounding instruction): exact, because the
+/// truncation and the fraction of a value under 2²³ are exact in f32.
+#[inline]
+fn round_grey(v: f32) -> u8 {
+    let t = v as u32;
+    (t + (v - t as f32 >= 0.5) as u32) as u8
 }
 
 /// The 0–255 greyscale map of a disparity map (see the module documentation).
@@ -270,7 +313,7 @@ pub fn normalise(map: &DisparityMap, cfg: &NormaliseConfig) -> GrayImage {
                 // Every estimate is zero disparity: all infinitely far.
                 0
             } else {
-                (255.0 * d / scale).min(255.0).round() as u8
+                round_grey((255.0 * d / scale).min(255.0))
             }
         })
         .collect();
@@ -291,6 +334,54 @@ mod tests {
         assert_eq!(percentile(&mut v, 95.0), Some(10.0));
         assert_eq!(percentile(&mut v, 1.0), Some(1.0));
         assert_eq!(percentile(&mut [], 50.0), None);
+    }
+
+    #[test]
+    fn scale_and_rounding_equal_the_plain_definitions() {
+        // The radix selection against `percentile` (a full selection), and `round_grey`
+        // against `f32::round`, on maps with repeats, zeros (both signs), holes, values that
+        // share a bucket and values spread over many.
+        let mut seed = 9u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as u32
+        };
+        for case in 0..40 {
+            let data: Vec<f32> = (0..1 + case * 37)
+                .map(|_| match next() % 8 {
+                    0 => f32::NAN,
+                    1 => -0.0,
+                    2 => 0.0,
+                    3 => 3.0 + (next() % 4) as f32 * 1e-6,
+                    4 => -1.0,
+                    _ => (next() % 100_000) as f32 / 997.0,
+                })
+                .collect();
+            let map = DisparityMap::new(FrameSize::new(data.len() as u32, 1), data).unwrap();
+            for p in [1.0, 50.0, 99.0, 100.0] {
+                let cfg = NormaliseConfig {
+                    high_percentile: p,
+                    ..NormaliseConfig::default()
+                };
+                let mut valid: Vec<f32> =
+                    map.data.iter().copied().filter(|&d| is_valid(d)).collect();
+                let want = percentile(&mut valid, p);
+                let got = normalisation_scale(&map, &cfg);
+                assert_eq!(
+                    got.map(f32::to_bits),
+                    want.map(f32::to_bits),
+                    "case {case} p {p}"
+                );
+            }
+        }
+        for i in 0..=255 * 64 {
+            let v = i as f32 / 64.0;
+            for v in [v, f32::from_bits(v.to_bits().saturating_sub(1)), 0.49999997] {
+                assert_eq!(round_grey(v), v.round() as u8, "{v}");
+            }
+        }
     }
 
     #[test]
