@@ -21,6 +21,7 @@ use deepfly_core::FrameSize;
 use deepfly_core::waypoint::Intrinsics;
 use features::Feature;
 use image::GrayImage;
+use multiversion::multiversion;
 use nalgebra::{Matrix3, SMatrix, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -282,48 +283,60 @@ fn match_features(
 /// Refines match positions to sub-pixel precision: the 11x11 patch around each corner of `a`
 /// is compared (zero-mean normalised cross-correlation) with `b` at offsets of ±2 px around
 /// the match, and a parabola through the best score and its neighbours gives the fraction in
-/// x and y. Matches whose best ZNCC is below 0.8 are dropped.
+/// x and y. Matches whose best ZNCC is below 0.8 are dropped. The correlation comes from exact
+/// integer sums, `(n Σab − Σa Σb) / √((n Σa² − (Σa)²)(n Σb² − (Σb)²))`.
 fn refine(a: &GrayImage, b: &GrayImage, matches: Vec<Match>) -> Vec<Match> {
     const R: i64 = 5;
     const S: i64 = 2;
+    const D: usize = (2 * R + 1) as usize;
+    const N: i64 = (D * D) as i64;
     let (w, h) = (a.width() as i64, a.height() as i64);
-    const N: usize = ((2 * R + 1) * (2 * R + 1)) as usize;
     let (pa, pb) = (a.as_raw(), b.as_raw());
-    // The zero-mean, unit-norm patch around (cx, cy); None at the border or where flat.
-    let patch = |img: &[u8], cx: i64, cy: i64| -> Option<[f64; N]> {
-        if cx - R < 0 || cy - R < 0 || cx + R >= w || cy + R >= h {
-            return None;
-        }
-        let mut v = [0.0; N];
-        let mut k = 0;
-        for y in cy - R..=cy + R {
-            let row = (y * w + cx - R) as usize;
-            for &p in &img[row..row + (2 * R + 1) as usize] {
-                v[k] = p as f64;
-                k += 1;
-            }
-        }
-        let mean = v.iter().sum::<f64>() / N as f64;
-        v.iter_mut().for_each(|x| *x -= mean);
-        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if norm <= 1e-6 {
-            return None;
-        }
-        v.iter_mut().for_each(|x| *x /= norm);
-        Some(v)
-    };
+    let inside = |cx: i64, cy: i64| cx - R >= 0 && cy - R >= 0 && cx + R < w && cy + R < h;
     matches
         .into_par_iter()
         .filter_map(|m| {
             let (ax, ay) = (m.a.0 as i64, m.a.1 as i64);
             let (bx, by) = (m.b.0 as i64, m.b.1 as i64);
-            let ta = patch(pa, ax, ay)?;
+            if !inside(ax, ay) {
+                return None;
+            }
+            let mut ta = [[0u8; D]; D];
+            for (k, row) in ta.iter_mut().enumerate() {
+                let at = ((ay - R + k as i64) * w + ax - R) as usize;
+                row.copy_from_slice(&pa[at..at + D]);
+            }
+            let (sa, saa) = ta.iter().flatten().fold((0i64, 0i64), |(s, q), &v| {
+                let v = v as i64;
+                (s + v, q + v * v)
+            });
+            let va = N * saa - sa * sa;
+            if va == 0 {
+                // A flat patch: nothing to correlate.
+                return None;
+            }
             let mut scores = [[f64::NEG_INFINITY; (2 * S + 1) as usize]; (2 * S + 1) as usize];
             for dy in -S..=S {
                 for dx in -S..=S {
-                    if let Some(tb) = patch(pb, bx + dx, by + dy) {
+                    let (cx, cy) = (bx + dx, by + dy);
+                    if !inside(cx, cy) {
+                        continue;
+                    }
+                    let (mut sb, mut sbb, mut sab) = (0u32, 0u32, 0u32);
+                    for (k, ra) in ta.iter().enumerate() {
+                        let at = ((cy - R + k as i64) * w + cx - R) as usize;
+                        for (&p, &q) in ra.iter().zip(&pb[at..at + D]) {
+                            let (p, q) = (p as u32, q as u32);
+                            sb += q;
+                            sbb += q * q;
+                            sab += p * q;
+                        }
+                    }
+                    let (sb, sbb, sab) = (sb as i64, sbb as i64, sab as i64);
+                    let vb = N * sbb - sb * sb;
+                    if vb > 0 {
                         scores[(dy + S) as usize][(dx + S) as usize] =
-                            ta.iter().zip(&tb).map(|(p, q)| p * q).sum();
+                            (N * sab - sa * sb) as f64 / ((va as f64) * (vb as f64)).sqrt();
                     }
                 }
             }
@@ -803,34 +816,70 @@ pub fn warp(img: &GrayImage, h: &Matrix3<f64>) -> GrayImage {
     let (w, hh) = img.dimensions();
     let inv = h.try_inverse().unwrap_or_else(Matrix3::identity);
     let src = img.as_raw();
-    let (wi, hi) = (w as i64, hh as i64);
-    let at = |x: i64, y: i64| src[(y.clamp(0, hi - 1) * wi + x.clamp(0, wi - 1)) as usize] as f64;
     let mut out = vec![0u8; (w * hh) as usize];
-    let step = inv.column(0).into_owned();
-    out.par_chunks_mut(w as usize)
+    // Bands of 16 rows: a task per row costs more than the row.
+    out.par_chunks_mut(16 * w as usize)
         .enumerate()
-        .for_each(|(y, row)| {
-            // The source point is linear in x along a row: one add per pixel instead of a
-            // matrix product.
-            let mut p = inv * Vector3::new(0.0, y as f64, 1.0);
-            for o in row.iter_mut() {
-                let r = 1.0 / p.z;
-                let (sx, sy) = (p.x * r, p.y * r);
-                p += step;
-                // floor without a libm call (baseline x86-64 has no rounding instruction).
-                let floor = |v: f64| {
-                    let t = v as i64;
-                    if (t as f64) > v { t - 1 } else { t }
-                };
-                let (x0, y0) = (floor(sx), floor(sy));
-                let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
-                let v = (at(x0, y0) * (1.0 - fx) + at(x0 + 1, y0) * fx) * (1.0 - fy)
-                    + (at(x0, y0 + 1) * (1.0 - fx) + at(x0 + 1, y0 + 1) * fx) * fy;
-                // v is in [0, 255]: round half up without a libm call.
-                *o = (v + 0.5) as u8;
+        .for_each(|(band, rows)| {
+            for (k, row) in rows.chunks_mut(w as usize).enumerate() {
+                warp_row(src, w as usize, hh as usize, &inv, 16 * band + k, row);
             }
         });
     GrayImage::from_raw(w, hh, out).expect("w*h pixels")
+}
+
+/// One output row of [`warp`]: the source positions first, in a loop that vectorises (the
+/// projective division, the floor, the weights), then the four taps and the blend.
+#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1", "aarch64+neon"))]
+fn warp_row(src: &[u8], w: usize, h: usize, inv: &Matrix3<f64>, y: usize, row: &mut [u8]) {
+    const CHUNK: usize = 64;
+    let base = inv * Vector3::new(0.0, y as f64, 1.0);
+    let step = inv.column(0).into_owned();
+    let (mut ix, mut iy) = ([0i32; CHUNK], [0i32; CHUNK]);
+    let (mut fx, mut fy) = ([0f32; CHUNK], [0f32; CHUNK]);
+    let (wm, hm) = (w as i32 - 1, h as i32 - 1);
+    for (c, out) in row.chunks_mut(CHUNK).enumerate() {
+        let x0 = c * CHUNK;
+        for k in 0..out.len() {
+            let x = (x0 + k) as f64;
+            let (px, py, pz) = (
+                base.x + x * step.x,
+                base.y + x * step.y,
+                base.z + x * step.z,
+            );
+            let (sx, sy) = (px / pz, py / pz);
+            // Far outside the image (or behind the camera) every tap clamps to the edge; the
+            // cap keeps the conversion in range.
+            let (sx, sy) = (
+                sx.clamp(-2.0, w as f64 + 1.0),
+                sy.clamp(-2.0, h as f64 + 1.0),
+            );
+            // floor without a libm call: truncation, one down for negatives.
+            let (tx, ty) = (sx as i32, sy as i32);
+            let (tx, ty) = (
+                tx - ((tx as f64) > sx) as i32,
+                ty - ((ty as f64) > sy) as i32,
+            );
+            (ix[k], iy[k]) = (tx, ty);
+            (fx[k], fy[k]) = ((sx - tx as f64) as f32, (sy - ty as f64) as f32);
+        }
+        for (k, o) in out.iter_mut().enumerate() {
+            let (xa, xb) = (
+                ix[k].clamp(0, wm) as usize,
+                (ix[k] + 1).clamp(0, wm) as usize,
+            );
+            let (ya, yb) = (
+                iy[k].clamp(0, hm) as usize,
+                (iy[k] + 1).clamp(0, hm) as usize,
+            );
+            let at = |x: usize, y: usize| src[y * w + x] as f32;
+            let top = at(xa, ya) + fx[k] * (at(xb, ya) - at(xa, ya));
+            let bottom = at(xa, yb) + fx[k] * (at(xb, yb) - at(xa, yb));
+            let v = top + fy[k] * (bottom - top);
+            // v is in [0, 255]: round half up without a libm call.
+            *o = (v + 0.5) as u8;
+        }
+    }
 }
 
 fn to_array(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
@@ -935,6 +984,46 @@ mod tests {
     struct BriefLike {
         at: (u32, u32),
         dist: Vec<u32>,
+    }
+
+    #[test]
+    fn warp_by_hand() {
+        // A ramp of 3 grey levels per column and 10 per row (repeating every 10 rows), 40x30.
+        let img = GrayImage::from_fn(40, 30, |x, y| image::Luma([(3 * x + 10 * (y % 10)) as u8]));
+        // Identity: the same image.
+        assert_eq!(warp(&img, &Matrix3::identity()), img);
+        // Output (x, y) reads source (x + 0.5, y − 1): the mean of columns x and x + 1 of row
+        // y − 1, 3x + 1.5 → rounded half up to 3x + 2; row 0 reads row −1, clamped to row 0;
+        // the last column reads columns 39 and 40, clamped to 39.
+        let h = Matrix3::new(1.0, 0.0, -0.5, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0);
+        let out = warp(&img, &h);
+        let src_row = |y: u32| 10 * (y.saturating_sub(1) % 10);
+        for (x, y) in [(0, 0), (5, 3), (20, 11), (38, 29)] {
+            assert_eq!(
+                out.get_pixel(x, y)[0] as u32,
+                3 * x + 2 + src_row(y),
+                "({x}, {y})"
+            );
+        }
+        assert_eq!(out.get_pixel(39, 5)[0] as u32, 3 * 39 + src_row(5));
+        // A projective map (a plane seen at an angle): against the definition in f64 at a
+        // few pixels, to within the rounding of the blend.
+        let h = Matrix3::new(1.02, 0.01, -1.0, -0.01, 0.99, 2.0, 2e-4, -1e-4, 1.0);
+        let out = warp(&img, &h);
+        let inv = h.try_inverse().unwrap();
+        for (x, y) in [(3u32, 4u32), (17, 9), (30, 25), (1, 28)] {
+            let p = inv * Vector3::new(x as f64, y as f64, 1.0);
+            let (sx, sy) = (p.x / p.z, p.y / p.z);
+            let (x0, y0) = (sx.floor(), sy.floor());
+            let at = |i: f64, j: f64| {
+                img.get_pixel(i.clamp(0.0, 39.0) as u32, j.clamp(0.0, 29.0) as u32)[0] as f64
+            };
+            let (fx, fy) = (sx - x0, sy - y0);
+            let v = (at(x0, y0) * (1.0 - fx) + at(x0 + 1.0, y0) * fx) * (1.0 - fy)
+                + (at(x0, y0 + 1.0) * (1.0 - fx) + at(x0 + 1.0, y0 + 1.0) * fx) * fy;
+            let got = out.get_pixel(x, y)[0] as f64;
+            assert!((got - v).abs() <= 0.5 + 1e-3, "({x}, {y}): {got} vs {v}");
+        }
     }
 
     #[test]
