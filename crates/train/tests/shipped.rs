@@ -68,7 +68,7 @@ fn shipped_model_beats_every_constant_on_unseen_maps() {
         })
         .sum::<f64>()
         / targets.len() as f64;
-    // Measured: 0.235 against 0.370 (models/README.md).
+    // Measured: 0.234 against 0.370 (models/README.md).
     assert!(
         stats.loss < 0.8 * constant_loss,
         "loss {} vs best constant {constant_loss}",
