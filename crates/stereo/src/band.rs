@@ -30,13 +30,26 @@ const MID: usize = K + 2;
 /// Sentinel outside a band.
 const BIG: u8 = u8::MAX;
 
-/// Half-size image, each pixel the rounded mean of a 2x2 block: `image`'s area-averaging
-/// thumbnail of the even-sized part (an odd last row or column is dropped, so coarse pixel i
-/// covers full-size pixels 2i and 2i + 1 exactly, as [`offsets`] assumes).
+/// Half-size image, each pixel the rounded mean of a 2x2 block, `(a + b + c + d + 2) / 4`:
+/// what `image`'s area-averaging thumbnail of the even-sized part gives (tested equal), in a
+/// loop that vectorises — the thumbnail's per-pixel windows took a millisecond per pair. An
+/// odd last row or column is dropped, so coarse pixel i covers full-size pixels 2i and 2i + 1
+/// exactly, as [`offsets`] assumes.
 pub fn downsample2(img: &GrayImage) -> GrayImage {
-    let (w, h) = (img.width() / 2, img.height() / 2);
-    let even = image::imageops::crop_imm(img, 0, 0, 2 * w, 2 * h);
-    image::imageops::thumbnail(&*even, w, h)
+    let (w, h) = (img.width() as usize / 2, img.height() as usize / 2);
+    let (src, sw) = (img.as_raw(), img.width() as usize);
+    let mut out = vec![0u8; w * h];
+    for (y, row) in out.chunks_exact_mut(w.max(1)).enumerate().take(h) {
+        let (a, b) = (
+            &src[2 * y * sw..][..2 * w],
+            &src[(2 * y + 1) * sw..][..2 * w],
+        );
+        for (x, o) in row.iter_mut().enumerate() {
+            let s = a[2 * x] as u16 + a[2 * x + 1] as u16 + b[2 * x] as u16 + b[2 * x + 1] as u16;
+            *o = ((s + 2) / 4) as u8;
+        }
+    }
+    GrayImage::from_raw(w as u32, h as u32, out).expect("w*h pixels")
 }
 
 /// Band offsets at full resolution from a dense half-resolution map `coarse` of the
@@ -1476,6 +1489,20 @@ mod tests {
             (s.width(), s.height(), s.as_raw().clone()),
             (2, 1, vec![25, 1])
         );
+    }
+
+    #[test]
+    fn downsample_equals_images_thumbnail() {
+        let mut seed = 1u32;
+        for (w, h) in [(2, 2), (5, 3), (64, 37), (641, 369)] {
+            let img = GrayImage::from_fn(w, h, |_, _| {
+                seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+                image::Luma([(seed >> 24) as u8])
+            });
+            let even = image::imageops::crop_imm(&img, 0, 0, w / 2 * 2, h / 2 * 2);
+            let want = image::imageops::thumbnail(&*even, w / 2, h / 2);
+            assert_eq!(downsample2(&img), want, "{w}x{h}");
+        }
     }
 
     #[test]
