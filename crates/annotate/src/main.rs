@@ -81,13 +81,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 .with_context(|| format!("opening {}", dataset.display()))?;
             let s = convert::export(&ds, format, &output)
                 .with_context(|| format!("exporting {format} to {}", output.display()))?;
-            println!(
-                "exported {} maps ({} boxes) as {format} to {}; {} unlabelled maps left out",
-                s.maps,
-                s.boxes,
-                output.display(),
-                s.skipped_unlabelled
-            );
+            println!("{}", s.message(format, &output));
         }
         Cmd::Import {
             dataset,
@@ -98,12 +92,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 .with_context(|| format!("opening {}", dataset.display()))?;
             let s = convert::import(&mut ds, format, &input)
                 .with_context(|| format!("importing {format} labels from {}", input.display()))?;
-            println!(
-                "imported {format} labels into {}: {} written, {} unchanged",
-                dataset.display(),
-                s.written,
-                s.unchanged
-            );
+            println!("{}", s.message(format, &dataset));
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -317,13 +317,7 @@ fn export(dataset: &Path, format: LabelFormat, out: &Path) -> Result<()> {
     let ds = open(dataset)?;
     let s = convert::export(&ds, format, out)
         .with_context(|| format!("exporting {format} to {}", out.display()))?;
-    println!(
-        "exported {} maps ({} boxes) as {format} to {}; {} unlabelled maps left out",
-        s.maps,
-        s.boxes,
-        out.display(),
-        s.skipped_unlabelled
-    );
+    println!("{}", s.message(format, out));
     Ok(())
 }
 
@@ -331,12 +325,7 @@ fn import(dataset: &Path, format: LabelFormat, input: &Path) -> Result<()> {
     let mut ds = open(dataset)?;
     let s = convert::import(&mut ds, format, input)
         .with_context(|| format!("importing {format} labels from {}", input.display()))?;
-    println!(
-        "imported {format} labels into {}: {} written, {} unchanged",
-        dataset.display(),
-        s.written,
-        s.unchanged
-    );
+    println!("{}", s.message(format, dataset));
     Ok(())
 }
 

@@ -130,6 +130,31 @@ pub struct ImportSummary {
     pub unchanged: usize,
 }
 
+impl ExportSummary {
+    /// The line both CLIs print after an export of `format` to `out`.
+    pub fn message(&self, format: LabelFormat, out: &Path) -> String {
+        format!(
+            "exported {} maps ({} boxes) as {format} to {}; {} unlabelled maps left out",
+            self.maps,
+            self.boxes,
+            out.display(),
+            self.skipped_unlabelled
+        )
+    }
+}
+
+impl ImportSummary {
+    /// The line both CLIs print after an import of `format` labels into `dataset`.
+    pub fn message(&self, format: LabelFormat, dataset: &Path) -> String {
+        format!(
+            "imported {format} labels into {}: {} written, {} unchanged",
+            dataset.display(),
+            self.written,
+            self.unchanged
+        )
+    }
+}
+
 /// The labelled samples of a dataset, for exporters: `(id, label)`.
 fn answered(ds: &Dataset) -> (Vec<(&str, &Label)>, usize) {
     let mut out = Vec::new();
