@@ -1,6 +1,6 @@
 //! Features for rectification: FAST-9 corner scores and BRIEF-256 descriptors, the same
 //! corners, scores and Hamming distances as imageproc 0.25's `corners_fast9` and `brief`
-//! (tested equal), at a fraction of the time — those were 60 % of a rectification.
+//! (tested equal), at a fraction of the time — those two were over half of a rectification.
 //!
 //! **FAST-9** (Rosten & Drummond 2006): a pixel is a corner at threshold `t` when 9
 //! contiguous pixels of a 16-pixel circle of radius 3 are all brighter than `c + t` or all
@@ -11,7 +11,8 @@
 //! byte-wide vector minima. The circle is imageproc 0.25's, whose points 4 and 8 are swapped
 //! against the standard order (fixed in 0.27): the rectifier was tuned with it, and the
 //! standard circle measured worse here (3.2° off on the drift test of `tests/rectify.rs`,
-//! limit 1.5°; median direction error on rendered manoeuvres 0.6° against 0.4°).
+//! limit 1.5°; on rendered manoeuvres a median direction error of 0.6° against 0.4°, and two
+//! backlit pairs accepted more than 10° off).
 //!
 //! **BRIEF** (Calonder et al. 2010): bit i of a keypoint's descriptor says whether the 5x5
 //! box mean (integer, clipped at the border) at the first point of test i is below that at
