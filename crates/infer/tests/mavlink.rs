@@ -63,6 +63,11 @@ fn start_peer(module: &str, script: &str, extra: &[&str]) -> Option<Peer> {
 }
 
 impl Peer {
+    /// The link address that reaches it.
+    fn address(&self) -> String {
+        format!("udpout:127.0.0.1:{}", self.port)
+    }
+
     /// Waits (bounded) for the peer to write its report after the landing.
     fn report(mut self) -> Value {
         let t0 = Instant::now();
@@ -97,6 +102,16 @@ fn cfg() -> MavlinkConfig {
     }
 }
 
+/// A leg straight ahead.
+fn straight(forward_m: f64) -> Command {
+    Command::Leg {
+        forward_m,
+        right_m: 0.0,
+        up_m: 0.0,
+        yaw_deg: 0.0,
+    }
+}
+
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol
 }
@@ -104,8 +119,7 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 /// Arm, take-off, slide, leg, land against the peer as `firmware`; returns the report.
 fn scripted_flight(firmware: &str) -> Option<Value> {
     let peer = peer(&["--firmware", firmware])?;
-    let mut link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg())
-        .expect("connects, arms, climbs");
+    let mut link = MavlinkLink::connect(&peer.address(), cfg()).expect("connects, arms, climbs");
     assert_eq!(
         link.firmware(),
         if firmware == "px4" {
@@ -292,17 +306,9 @@ fn interrupted_leg(
     landed_at_hold: bool,
 ) -> Option<LinkError> {
     let peer = peer(peer_args)?;
-    let mut link =
-        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg).expect("connects");
+    let mut link = MavlinkLink::connect(&peer.address(), cfg).expect("connects");
     let t = Instant::now();
-    let e = link
-        .execute(&Command::Leg {
-            forward_m: 10.0,
-            right_m: 0.0,
-            up_m: 0.0,
-            yaw_deg: 0.0,
-        })
-        .unwrap_err();
+    let e = link.execute(&straight(10.0)).unwrap_err();
     assert!(matches!(e, LinkError::Lost(_)), "{e}");
     assert!(link.execute(&Command::Hover).is_err());
     link.execute(&Command::Land).unwrap();
@@ -373,8 +379,7 @@ fn mavsdk_action_server_accepts_arm_offboard_and_the_leg() {
         firmware: Firmware::Px4,
         ..cfg()
     };
-    let mut link =
-        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg).expect("connects");
+    let mut link = MavlinkLink::connect(&peer.address(), cfg).expect("connects");
     link.execute(&Command::Slide { right_m: -0.25 }).unwrap();
     link.execute(&Command::Leg {
         forward_m: 4.33,
@@ -446,7 +451,7 @@ fn a_refused_arm_request_is_an_error_naming_the_command() {
     let Some(peer) = peer(&["--deny-arm", "--duration", "8"]) else {
         return;
     };
-    let e = MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg())
+    let e = MavlinkLink::connect(&peer.address(), cfg())
         .err()
         .expect("refused");
     assert!(matches!(e, LinkError::Refused(_)), "{e}");
@@ -462,8 +467,8 @@ fn an_unanswered_arm_request_is_sent_again() {
     let Some(peer) = peer(&["--ignore-first-arm"]) else {
         return;
     };
-    let mut link = MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg())
-        .expect("the second try is answered");
+    let mut link =
+        MavlinkLink::connect(&peer.address(), cfg()).expect("the second try is answered");
     link.execute(&Command::Land).unwrap();
     let r = peer.report();
     let arms: Vec<&Value> = r["commands"]
@@ -501,17 +506,9 @@ fn a_leg_that_does_not_arrive_fails_and_holds() {
         min_speed_mps: 10.0,
         ..cfg()
     };
-    let mut link =
-        MavlinkLink::connect(&format!("udpout:127.0.0.1:{}", peer.port), cfg).expect("connects");
+    let mut link = MavlinkLink::connect(&peer.address(), cfg).expect("connects");
     let t = Instant::now();
-    let e = link
-        .execute(&Command::Leg {
-            forward_m: 5.0,
-            right_m: 0.0,
-            up_m: 0.0,
-            yaw_deg: 0.0,
-        })
-        .unwrap_err();
+    let e = link.execute(&straight(5.0)).unwrap_err();
     assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
     assert!(matches!(e, LinkError::Refused(_)), "{e}");
     assert!(e.to_string().contains("not there after 4 s: 5.00 m"), "{e}");

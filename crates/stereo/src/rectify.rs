@@ -183,7 +183,6 @@ fn test_pairs(seed: u64) -> [[(i32, i32); 2]; 256] {
 /// first in raster order. Rows of cells run in parallel.
 fn corners(img: &GrayImage, cfg: &RectifyConfig) -> Vec<(u32, u32)> {
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let margin = MARGIN;
     let cell = cfg.grid_cell.max(4) as usize;
     let gw = w.div_ceil(cell);
     // A corner's FAST score is the largest threshold at which it is still a corner, so the
@@ -191,8 +190,8 @@ fn corners(img: &GrayImage, cfg: &RectifyConfig) -> Vec<(u32, u32)> {
     // whenever it has one there: one pass serves both.
     let threshold = cfg.fast_min_threshold.min(cfg.fast_threshold);
     let px = img.as_raw();
-    let (x0, x1) = (margin, w.saturating_sub(margin));
-    if x1 <= x0 || h <= 2 * margin {
+    let (x0, x1) = (MARGIN, w.saturating_sub(MARGIN));
+    if x1 <= x0 || h <= 2 * MARGIN {
         return Vec::new();
     }
     (0..h.div_ceil(cell))
@@ -200,7 +199,7 @@ fn corners(img: &GrayImage, cfg: &RectifyConfig) -> Vec<(u32, u32)> {
         .flat_map_iter(|gy| {
             let mut best: Vec<Option<(u8, u32, u32)>> = vec![None; gw];
             let mut m = vec![0u8; w];
-            for y in (gy * cell).max(margin)..((gy + 1) * cell).min(h - margin) {
+            for y in (gy * cell).max(MARGIN)..((gy + 1) * cell).min(h - MARGIN) {
                 features::row_arc_minima(px, w, y, x0, x1, &mut m);
                 for x in x0..x1 {
                     // Arc minimum m: a corner at thresholds below m, score m − 1.
