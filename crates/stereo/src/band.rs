@@ -218,24 +218,34 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
     }
 }
 
-/// The vertical and both diagonal paths of one row with AVX2: each pixel's costs are loaded
-/// once for its three steps, and the row's bounds are checked once up front rather than per
-/// access.
+/// One whole row of a pass with AVX2: per pixel, in scan order, the vertical and both
+/// diagonal steps (from the previous row), the horizontal step (from the previous pixel) and
+/// the sum of the four paths. One loop for all four lets the out-of-order core run the
+/// vertical steps of the next pixels while the horizontal path waits on its chain (each step
+/// needs the minimum of the one before); the three vertical results are summed from registers.
+/// Each pixel's costs are loaded once, and the row's bounds are checked once up front. On
+/// the first row (`first`) every path starts at its costs: L = C.
+///
+/// The horizontal path keeps the previous pixel's costs in a register: reloading them from
+/// memory right after storing them, one byte off, would stall on every pixel (the store
+/// cannot be forwarded to a load it only partly covers). Band shifts of up to ±2 between
+/// neighbours are register shuffles.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn vertical_avx2(
+unsafe fn row_avx2(
+    first: bool,
+    forward: bool,
     crow: &[[u8; K]],
-    o: &[u16],
-    op: &[u16],
-    g: &[u8],
-    gp: &[u8],
+    (o, op): (&[u16], &[u16]),
+    (g, gp): (&[u8], &[u8]),
     lut: &[u8; 256],
     p1: u8,
     prev: [&[[u8; STATE]]; 3],
     prev_min: [&[u8]; 3],
     cur: [&mut [[u8; STATE]]; 3],
     cur_min: [&mut [u8]; 3],
+    orow: &mut [u16],
 ) {
     use std::arch::x86_64::*;
     const { assert!(K == 32) };
@@ -249,111 +259,52 @@ unsafe fn vertical_avx2(
     assert!(pvm.len() == w && pam.len() == w && pbm.len() == w);
     assert!(cv.len() == w && ca.len() == w && cb.len() == w);
     assert!(cvm.len() == w && cam.len() == w && cbm.len() == w);
+    assert!(orow.len() == w * K);
     let empty = fresh_state();
     // SAFETY (whole block): every index below is < w, the length of every slice (asserted);
-    // state loads stay inside STATE bytes (see `window_start`); AVX2 is enabled here and
+    // state loads stay inside STATE bytes (see `window_start`), cost loads are the K bytes of
+    // a cell, the sums are 32 u16 at x · K of `orow` (w · K long); AVX2 is enabled here and
     // checked by the caller.
     unsafe {
+        let big = _mm256_set1_epi8(-1);
         let p1v = _mm256_set1_epi8(p1 as i8);
-        // One step from state `q` (band start `oq`, minimum `mq`) with cost `c` and P2 `p2`;
-        // writes `out` and returns its minimum.
-        let step =
-            |c: __m256i, ox: i32, q: *const u8, oq: i32, mq: u8, p2: u8, out: *mut u8| -> u8 {
+        let hmin = |v: __m256i| -> u8 {
+            let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+            let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
+            _mm_extract_epi16::<0>(_mm_minpos_epu16(_mm_cvtepu8_epi16(r))) as u8
+        };
+        // The step from the three windows of the previous state (band index k − 1, k, k + 1)
+        // with cost `c`, the previous minimum `mq` and P2 `p2`.
+        let core = |c: __m256i, lo: __m256i, mid: __m256i, hi: __m256i, mq: u8, p2: u8| {
+            let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
+            let jump = _mm256_set1_epi8(mq.saturating_add(p2) as i8);
+            let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
+            _mm256_add_epi8(c, _mm256_sub_epi8(best, _mm256_set1_epi8(mq as i8)))
+        };
+        // A vertical or diagonal step from state `q` (band start `oq`); writes `out` and its
+        // minimum `out_min` and returns the new costs.
+        let step = |c: __m256i,
+                    ox: i32,
+                    q: *const u8,
+                    oq: i32,
+                    mq: u8,
+                    p2: u8,
+                    out: *mut u8,
+                    out_min: &mut u8|
+         -> __m256i {
+            let v = if first {
+                c
+            } else {
                 let pp = q.add(window_start(ox - oq));
                 let lo = _mm256_loadu_si256(pp as *const __m256i);
                 let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
                 let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
-                let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
-                let jump = _mm256_set1_epi8(mq.saturating_add(p2) as i8);
-                let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
-                let v = _mm256_add_epi8(c, _mm256_sub_epi8(best, _mm256_set1_epi8(mq as i8)));
-                _mm256_storeu_si256(out.add(MID) as *mut __m256i, v);
-                let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
-                let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
-                _mm_extract_epi16::<0>(_mm_minpos_epu16(_mm_cvtepu8_epi16(r))) as u8
+                core(c, lo, mid, hi, mq, p2)
             };
-        let p2 = |a: u8, b: u8| *lut.get_unchecked(a.abs_diff(b) as usize);
-        for x in 0..w {
-            let c = _mm256_loadu_si256(crow.get_unchecked(x).as_ptr() as *const __m256i);
-            let ox = *o.get_unchecked(x) as i32;
-            let gx = *g.get_unchecked(x);
-            *cvm.get_unchecked_mut(x) = step(
-                c,
-                ox,
-                pv.get_unchecked(x).as_ptr(),
-                *op.get_unchecked(x) as i32,
-                *pvm.get_unchecked(x),
-                p2(gx, *gp.get_unchecked(x)),
-                cv.get_unchecked_mut(x).as_mut_ptr(),
-            );
-            let (qa, oa, ma) = if x == 0 {
-                (empty.as_ptr(), ox, 0)
-            } else {
-                (
-                    pa.get_unchecked(x - 1).as_ptr(),
-                    *op.get_unchecked(x - 1) as i32,
-                    *pam.get_unchecked(x - 1),
-                )
-            };
-            *cam.get_unchecked_mut(x) = step(
-                c,
-                ox,
-                qa,
-                oa,
-                ma,
-                p2(gx, *gp.get_unchecked(x.saturating_sub(1))),
-                ca.get_unchecked_mut(x).as_mut_ptr(),
-            );
-            let (qb, ob, mb) = if x + 1 == w {
-                (empty.as_ptr(), ox, 0)
-            } else {
-                (
-                    pb.get_unchecked(x + 1).as_ptr(),
-                    *op.get_unchecked(x + 1) as i32,
-                    *pbm.get_unchecked(x + 1),
-                )
-            };
-            *cbm.get_unchecked_mut(x) = step(
-                c,
-                ox,
-                qb,
-                ob,
-                mb,
-                p2(gx, *gp.get_unchecked((x + 1).min(w - 1))),
-                cb.get_unchecked_mut(x).as_mut_ptr(),
-            );
-        }
-    }
-}
-
-/// The horizontal path of one row with AVX2, and the sum of the four paths per pixel. The
-/// previous pixel's costs stay in a register: reloading them from memory right after storing
-/// them, one byte off, would stall on every pixel (the store cannot be forwarded to a load it
-/// only partly covers). Band shifts of up to ±2 between neighbours are register shuffles.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn horizontal_avx2(
-    crow: &[[u8; K]],
-    o: &[u16],
-    g: &[u8],
-    lut: &[u8; 256],
-    p1: u8,
-    forward: bool,
-    paths: [&[[u8; STATE]]; 3],
-    orow: &mut [u16],
-) {
-    use std::arch::x86_64::*;
-    const { assert!(K == 32) };
-    let w = crow.len();
-    let [cv, ca, cb] = paths;
-    assert!(o.len() == w && g.len() == w && cv.len() == w && ca.len() == w && cb.len() == w);
-    assert!(orow.len() == w * K);
-    // SAFETY (whole block): loads of 32 bytes from the K-byte cost cells and of 16 bytes at MID
-    // and MID + 16 of STATE-byte path states; stores of 32 u16 into `orow` at x * K (its
-    // length is w * K); AVX2 is enabled here and checked by the caller.
-    unsafe {
-        let big = _mm256_set1_epi8(-1);
+            _mm256_storeu_si256(out.add(MID) as *mut __m256i, v);
+            *out_min = hmin(v);
+            v
+        };
         // shifted(v, t)[k] = v[k + t], BIG outside 0..K.
         let shifted = |v: __m256i, t: i32| -> __m256i {
             let up = _mm256_permute2x128_si256::<0x21>(v, big);
@@ -369,7 +320,7 @@ unsafe fn horizontal_avx2(
                 _ => unreachable!("shifts beyond 3 take the memory path"),
             }
         };
-        let p1v = _mm256_set1_epi8(p1 as i8);
+        let p2 = |a: u8, b: u8| *lut.get_unchecked(a.abs_diff(b) as usize);
         let mut prev = _mm256_setzero_si256();
         let mut prev_min = 0u8;
         // The previous costs at 2K of BIG padding: windows at shifts −(K + 1) ..= K + 1 read
@@ -377,49 +328,94 @@ unsafe fn horizontal_avx2(
         let mut spill = [BIG; 5 * K];
         for xs in 0..w {
             let x = if forward { xs } else { w - 1 - xs };
-            let (s, p2) = if xs == 0 {
-                (0, 0)
+            let c = _mm256_loadu_si256(crow.get_unchecked(x).as_ptr() as *const __m256i);
+            let ox = *o.get_unchecked(x) as i32;
+            let gx = *g.get_unchecked(x);
+            // Vertical and diagonals.
+            let vv = step(
+                c,
+                ox,
+                pv.get_unchecked(x).as_ptr(),
+                *op.get_unchecked(x) as i32,
+                *pvm.get_unchecked(x),
+                p2(gx, *gp.get_unchecked(x)),
+                cv.get_unchecked_mut(x).as_mut_ptr(),
+                cvm.get_unchecked_mut(x),
+            );
+            let (qa, oa, ma) = if x == 0 {
+                (empty.as_ptr(), ox, 0)
             } else {
-                let xp = if forward { x - 1 } else { x + 1 };
                 (
-                    o[x] as i32 - o[xp] as i32,
-                    lut[g[x].abs_diff(g[xp]) as usize],
+                    pa.get_unchecked(x - 1).as_ptr(),
+                    *op.get_unchecked(x - 1) as i32,
+                    *pam.get_unchecked(x - 1),
                 )
             };
-            let (lo, mid, hi) = if (-2..=2).contains(&s) {
-                (shifted(prev, s - 1), shifted(prev, s), shifted(prev, s + 1))
-            } else if s.abs() > K as i32 + 1 {
-                (big, big, big)
+            let va = step(
+                c,
+                ox,
+                qa,
+                oa,
+                ma,
+                p2(gx, *gp.get_unchecked(x.saturating_sub(1))),
+                ca.get_unchecked_mut(x).as_mut_ptr(),
+                cam.get_unchecked_mut(x),
+            );
+            let (qb, ob, mb) = if x + 1 == w {
+                (empty.as_ptr(), ox, 0)
             } else {
-                // Rare large shifts: through memory (this one stalls).
-                _mm256_storeu_si256(spill.as_mut_ptr().add(2 * K) as *mut __m256i, prev);
-                let at = |t: i32| {
-                    _mm256_loadu_si256(
-                        spill.as_ptr().offset(2 * K as isize + t as isize) as *const __m256i
-                    )
-                };
-                (at(s - 1), at(s), at(s + 1))
+                (
+                    pb.get_unchecked(x + 1).as_ptr(),
+                    *op.get_unchecked(x + 1) as i32,
+                    *pbm.get_unchecked(x + 1),
+                )
             };
-            let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
-            let jump = _mm256_set1_epi8(prev_min.saturating_add(p2) as i8);
-            let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
-            let c = _mm256_loadu_si256(crow[x].as_ptr() as *const __m256i);
-            let v = _mm256_add_epi8(c, _mm256_sub_epi8(best, _mm256_set1_epi8(prev_min as i8)));
-            let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
-            let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
-            prev_min = _mm_extract_epi16::<0>(_mm_minpos_epu16(_mm_cvtepu8_epi16(r))) as u8;
+            let vb = step(
+                c,
+                ox,
+                qb,
+                ob,
+                mb,
+                p2(gx, *gp.get_unchecked((x + 1).min(w - 1))),
+                cb.get_unchecked_mut(x).as_mut_ptr(),
+                cbm.get_unchecked_mut(x),
+            );
+            // Horizontal, from the previous pixel in scan order.
+            let v = if xs == 0 {
+                c
+            } else {
+                let xp = if forward { x - 1 } else { x + 1 };
+                let s = ox - *o.get_unchecked(xp) as i32;
+                let (lo, mid, hi) = if (-2..=2).contains(&s) {
+                    (shifted(prev, s - 1), shifted(prev, s), shifted(prev, s + 1))
+                } else if s.abs() > K as i32 + 1 {
+                    (big, big, big)
+                } else {
+                    // Rare large shifts: through memory (this one stalls).
+                    _mm256_storeu_si256(spill.as_mut_ptr().add(2 * K) as *mut __m256i, prev);
+                    let at = |t: i32| {
+                        _mm256_loadu_si256(
+                            spill.as_ptr().offset(2 * K as isize + t as isize) as *const __m256i
+                        )
+                    };
+                    (at(s - 1), at(s), at(s + 1))
+                };
+                core(c, lo, mid, hi, prev_min, p2(gx, *g.get_unchecked(xp)))
+            };
+            prev_min = hmin(v);
             prev = v;
             // Sum of the four paths, widened to u16.
-            let at = |st: &[u8; STATE], h: usize| {
-                _mm256_cvtepu8_epi16(_mm_loadu_si128(
-                    st.as_ptr().add(MID + 16 * h) as *const __m128i
-                ))
+            let wide = |v: __m256i, h: usize| {
+                _mm256_cvtepu8_epi16(if h == 0 {
+                    _mm256_castsi256_si128(v)
+                } else {
+                    _mm256_extracti128_si256::<1>(v)
+                })
             };
-            let halves = [_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v)];
-            for (h, vh) in halves.into_iter().enumerate() {
+            for h in 0..2 {
                 let sum = _mm256_add_epi16(
-                    _mm256_add_epi16(_mm256_cvtepu8_epi16(vh), at(&cv[x], h)),
-                    _mm256_add_epi16(at(&ca[x], h), at(&cb[x], h)),
+                    _mm256_add_epi16(wide(v, h), wide(vv, h)),
+                    _mm256_add_epi16(wide(va, h), wide(vb, h)),
                 );
                 _mm256_storeu_si256(orow.as_mut_ptr().add(x * K + 16 * h) as *mut __m256i, sum);
             }
@@ -551,86 +547,81 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
     let (crow, _) = cost[y * w * K..(y + 1) * w * K].as_chunks::<K>();
     let (g, gp) = (&guide[y * w..(y + 1) * w], &guide[yp * w..(yp + 1) * w]);
     let (o, op) = (&off[y * w..(y + 1) * w], &off[yp * w..(yp + 1) * w]);
-    if ys == 0 {
-        // Every path starts here: L = C.
-        for x in 0..w {
-            for st in [&mut cv[x], &mut ca[x], &mut cb[x]] {
-                st[MID..MID + K].copy_from_slice(&crow[x]);
-            }
-            let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
-            (cv_min[x], ca_min[x], cb_min[x]) = (m, m, m);
-        }
-    } else if cfg!(target_arch = "x86_64") && avx2 {
-        #[cfg(target_arch = "x86_64")]
+    let orow = &mut out[..w * K];
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
         // SAFETY: only with AVX2, which the CPU reports.
         unsafe {
-            vertical_avx2(
+            row_avx2(
+                ys == 0,
+                forward,
                 crow,
-                o,
-                op,
-                g,
-                gp,
+                (o, op),
+                (g, gp),
                 &lut,
                 p1,
                 [pv, pa, pb],
                 [pv_min, pa_min, pb_min],
                 [cv, ca, cb],
                 [cv_min, ca_min, cb_min],
+                orow,
             )
         };
-    } else {
-        for x in 0..w {
-            let c = &crow[x];
-            let ox = o[x] as i32;
-            cv_min[x] = step(
-                c,
-                &pv[x],
-                ox - op[x] as i32,
-                pv_min[x],
-                p1,
-                p2_of(g[x], gp[x]),
-                &mut cv[x],
-            );
-            let (pa_x, pam, sa) = if x == 0 {
-                (&empty, 0, 0)
-            } else {
-                (&pa[x - 1], pa_min[x - 1], ox - op[x - 1] as i32)
-            };
-            ca_min[x] = step(
-                c,
-                pa_x,
-                sa,
-                pam,
-                p1,
-                p2_of(g[x], gp[x.saturating_sub(1)]),
-                &mut ca[x],
-            );
-            let (pb_x, pbm, sb) = if x + 1 == w {
-                (&empty, 0, 0)
-            } else {
-                (&pb[x + 1], pb_min[x + 1], ox - op[x + 1] as i32)
-            };
-            cb_min[x] = step(
-                c,
-                pb_x,
-                sb,
-                pbm,
-                p1,
-                p2_of(g[x], gp[(x + 1).min(w - 1)]),
-                &mut cb[x],
-            );
+    }
+    if !avx2 {
+        if ys == 0 {
+            // Every path starts here: L = C.
+            for x in 0..w {
+                for st in [&mut cv[x], &mut ca[x], &mut cb[x]] {
+                    st[MID..MID + K].copy_from_slice(&crow[x]);
+                }
+                let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
+                (cv_min[x], ca_min[x], cb_min[x]) = (m, m, m);
+            }
+        } else {
+            for x in 0..w {
+                let c = &crow[x];
+                let ox = o[x] as i32;
+                cv_min[x] = step(
+                    c,
+                    &pv[x],
+                    ox - op[x] as i32,
+                    pv_min[x],
+                    p1,
+                    p2_of(g[x], gp[x]),
+                    &mut cv[x],
+                );
+                let (pa_x, pam, sa) = if x == 0 {
+                    (&empty, 0, 0)
+                } else {
+                    (&pa[x - 1], pa_min[x - 1], ox - op[x - 1] as i32)
+                };
+                ca_min[x] = step(
+                    c,
+                    pa_x,
+                    sa,
+                    pam,
+                    p1,
+                    p2_of(g[x], gp[x.saturating_sub(1)]),
+                    &mut ca[x],
+                );
+                let (pb_x, pbm, sb) = if x + 1 == w {
+                    (&empty, 0, 0)
+                } else {
+                    (&pb[x + 1], pb_min[x + 1], ox - op[x + 1] as i32)
+                };
+                cb_min[x] = step(
+                    c,
+                    pb_x,
+                    sb,
+                    pbm,
+                    p1,
+                    p2_of(g[x], gp[(x + 1).min(w - 1)]),
+                    &mut cb[x],
+                );
+            }
         }
-    }
-    // Horizontal, in scan order, with the four paths summed as each pixel completes.
-    let orow = &mut out[..w * K];
-    let mut done = false;
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: only with AVX2, which the CPU reports.
-        unsafe { horizontal_avx2(crow, o, g, &lut, p1, forward, [cv, ca, cb], orow) };
-        done = true;
-    }
-    if !done {
+        // Horizontal, in scan order, with the four paths summed as each pixel completes.
         let mut prev_min = 0u8;
         for xs in 0..w {
             let x = if forward { xs } else { w - 1 - xs };
