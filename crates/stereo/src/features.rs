@@ -72,7 +72,11 @@ fn arc_minima(img: &[u8], w: usize, at: usize, out: &mut [u8; N]) {
             }
         }
     }
-    let arcs = |d: &[[u8; N]; 16]| -> [u8; N] {
+    // A nested function that is always inlined, not a closure: each version of this function
+    // then compiles it with its own target features (a closure was compiled once, without
+    // them, and called from every version: the AVX2 one ran this part on SSE2).
+    #[inline(always)]
+    fn arcs(d: &[[u8; N]; 16]) -> [u8; N] {
         let (mut r2, mut r4) = ([[0u8; N]; 16], [[0u8; N]; 16]);
         run(d, 1, &mut r2);
         run(&r2, 2, &mut r4);
@@ -85,7 +89,7 @@ fn arc_minima(img: &[u8], w: usize, at: usize, out: &mut [u8; N]) {
             }
         }
         best
-    };
+    }
     let (b, d) = (arcs(&bright), arcs(&dark));
     for j in 0..N {
         out[j] = b[j].max(d[j]);

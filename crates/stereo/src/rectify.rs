@@ -222,6 +222,79 @@ fn detect(img: &GrayImage, cfg: &RectifyConfig, tests: &[[(i32, i32); 2]; 256]) 
     features::describe(&means, img.width() as usize, &pts, tests)
 }
 
+/// One side's descriptors in row order (ties by index), as separate arrays, so that a search
+/// reads the rows within reach contiguously.
+struct ByRow {
+    idx: Vec<u32>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    bits: Vec<[u64; 4]>,
+}
+
+impl ByRow {
+    fn new(d: &[Feature]) -> Self {
+        let mut order: Vec<usize> = (0..d.len()).collect();
+        order.sort_by_key(|&i| (d[i].y, i));
+        Self {
+            idx: order.iter().map(|&i| i as u32).collect(),
+            x: order.iter().map(|&i| d[i].x as f32).collect(),
+            y: order.iter().map(|&i| d[i].y as f32).collect(),
+            bits: order.iter().map(|&i| d[i].bits).collect(),
+        }
+    }
+
+    /// The nearest descriptor to `from` within `max_dx` columns and `max_dy` rows (lowest
+    /// index on ties) and the second-nearest distance (`u32::MAX` if none), as
+    /// `(index, distance, second)`; `None` when nothing is within reach.
+    fn nearest(&self, from: &Feature, max_dx: f32, max_dy: f32) -> Option<(usize, u32, u32)> {
+        let fy = from.y as f32;
+        let first = self.y.partition_point(|&y| y < fy - max_dy);
+        let last = first + self.y[first..].partition_point(|&y| y - fy <= max_dy);
+        let r = first..last;
+        let (k1, k2) = two_smallest(
+            &from.bits,
+            from.x as f32,
+            max_dx,
+            &self.x[r.clone()],
+            &self.bits[r.clone()],
+            &self.idx[r],
+        );
+        let (d1, d2) = ((k1 >> 32) as u32, (k2 >> 32) as u32);
+        (d1 != u32::MAX).then_some(((k1 & 0xffff_ffff) as usize, d1, d2))
+    }
+}
+
+/// The two smallest keys `distance << 32 | index` over the candidates, a candidate more than
+/// `max_dx` columns away counting as distance `u32::MAX`: the smallest is the nearest
+/// descriptor (lowest index on ties), the second holds the smallest distance among the
+/// others — whatever order the candidates come in. With the popcount instruction where the
+/// CPU has one (without it, `count_ones` is a dozen instructions a word). Independent lanes
+/// that the compiler could vectorise measured slower: it kept them in memory.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512vpopcntdq+popcnt",
+    "x86_64+avx2+popcnt",
+    "x86_64+popcnt",
+    "aarch64+neon"
+))]
+fn two_smallest(
+    bits: &[u64; 4],
+    fx: f32,
+    max_dx: f32,
+    xs: &[f32],
+    cand: &[[u64; 4]],
+    idx: &[u32],
+) -> (u64, u64) {
+    let (mut k1, mut k2) = (u64::MAX, u64::MAX);
+    for ((&x, c), &j) in xs.iter().zip(cand).zip(idx) {
+        let h = (0..4).map(|i| (bits[i] ^ c[i]).count_ones()).sum::<u32>();
+        let h = if (x - fx).abs() > max_dx { u32::MAX } else { h };
+        let key = (h as u64) << 32 | j as u64;
+        let (lo, hi) = (k1.min(key), k1.max(key));
+        (k1, k2) = (lo, k2.min(hi));
+    }
+    (k1, k2)
+}
+
 /// Cross-checked ratio-test matches within the search window.
 fn match_features(
     da: &[Feature],
@@ -230,47 +303,15 @@ fn match_features(
     cfg: &RectifyConfig,
 ) -> Vec<Match> {
     let (max_dy, max_dx) = (cfg.max_row_shift * size.h(), cfg.max_col_shift * size.w());
-    // Each side's descriptors by row, so a search visits only the rows within reach.
-    let by_row = |d: &[Feature]| -> (Vec<usize>, Vec<f32>) {
-        let mut order: Vec<usize> = (0..d.len()).collect();
-        order.sort_by_key(|&i| (d[i].y, i));
-        let ys = order.iter().map(|&i| d[i].y as f32).collect();
-        (order, ys)
-    };
-    let (ra, rb) = (by_row(da), by_row(db));
-    // The nearest descriptor (lowest index on ties) and the second-nearest distance.
-    let best = |from: &Feature,
-                to: &[Feature],
-                (order, ys): &(Vec<usize>, Vec<f32>)|
-     -> Option<(usize, u32, u32)> {
-        let (fx, fy) = (from.x as f32, from.y as f32);
-        let first = ys.partition_point(|&y| y < fy - max_dy);
-        let mut b = (usize::MAX, u32::MAX, u32::MAX);
-        for (&j, &y) in order[first..].iter().zip(&ys[first..]) {
-            if y - fy > max_dy {
-                break;
-            }
-            let d = &to[j];
-            if (d.x as f32 - fx).abs() > max_dx {
-                continue;
-            }
-            let h = from.hamming(d);
-            if h < b.1 || (h == b.1 && j < b.0) {
-                b = (j, h, b.1);
-            } else if h < b.2 {
-                b.2 = h;
-            }
-        }
-        (b.0 != usize::MAX).then_some(b)
-    };
+    let (ra, rb) = rayon::join(|| ByRow::new(da), || ByRow::new(db));
     da.par_iter()
         .enumerate()
         .filter_map(|(i, a)| {
-            let (j, d1, d2) = best(a, db, &rb)?;
+            let (j, d1, d2) = rb.nearest(a, max_dx, max_dy)?;
             if d1 > cfg.max_hamming || (d1 as f32) >= cfg.ratio * d2 as f32 {
                 return None;
             }
-            let (back, _, _) = best(&db[j], da, &ra)?;
+            let (back, _, _) = ra.nearest(&db[j], max_dx, max_dy)?;
             (back == i).then(|| Match {
                 a: (a.x as f64, a.y as f64),
                 b: (db[j].x as f64, db[j].y as f64),
@@ -935,6 +976,54 @@ pub fn rectify(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The window search equals the plain definition — over every feature, those within
+    /// `max_dy` rows and `max_dx` columns, the lowest (distance, index) and the smallest
+    /// distance among the others — on features with many tied distances.
+    #[test]
+    fn nearest_equals_a_plain_search() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // Descriptors from a pool of 8 with a bit or two flipped: ties and near ties.
+        let pool: Vec<[u64; 4]> = (0..8)
+            .map(|_| std::array::from_fn(|_| rng.random()))
+            .collect();
+        let mut feature = |rng: &mut ChaCha8Rng| {
+            let mut bits = pool[rng.random_range(0..8)];
+            for _ in 0..rng.random_range(0..3) {
+                bits[rng.random_range(0..4)] ^= 1 << rng.random_range(0..64);
+            }
+            Feature {
+                x: rng.random_range(0..640),
+                y: rng.random_range(0..368),
+                bits,
+            }
+        };
+        let to: Vec<Feature> = (0..500).map(|_| feature(&mut rng)).collect();
+        let by = ByRow::new(&to);
+        let (max_dx, max_dy) = (0.4 * 640.0, 0.12 * 368.0);
+        let mut found = 0;
+        for _ in 0..300 {
+            let q = feature(&mut rng);
+            let (fx, fy) = (q.x as f32, q.y as f32);
+            let mut near: Vec<(u32, usize)> = to
+                .iter()
+                .enumerate()
+                .filter(|(_, d)| {
+                    let (x, y) = (d.x as f32, d.y as f32);
+                    y >= fy - max_dy && y - fy <= max_dy && (x - fx).abs() <= max_dx
+                })
+                .map(|(j, d)| (q.hamming(d), j))
+                .collect();
+            near.sort();
+            let want = near.first().map(|&(d1, j)| {
+                let d2 = near.get(1).map_or(u32::MAX, |&(d, _)| d);
+                (j, d1, d2)
+            });
+            found += want.is_some() as usize;
+            assert_eq!(by.nearest(&q, max_dx, max_dy), want);
+        }
+        assert!(found > 250, "most queries have candidates ({found})");
+    }
 
     /// The corners and descriptors imageproc 0.25 gives (what the rectifier used before
     /// module `features`): the strongest `corners_fast9` corner per cell and `brief` with the
