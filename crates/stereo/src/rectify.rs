@@ -877,7 +877,8 @@ fn warp_row(src: &[u8], w: usize, h: usize, inv: &Matrix3<f64>, y: usize, row: &
     let step = inv.column(0).into_owned();
     let (mut ix, mut iy) = ([0i32; CHUNK], [0i32; CHUNK]);
     let (mut fx, mut fy) = ([0f32; CHUNK], [0f32; CHUNK]);
-    let (wm, hm) = (w as i32 - 1, h as i32 - 1);
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
     for (c, out) in row.chunks_mut(CHUNK).enumerate() {
         let x0 = c * CHUNK;
         for k in 0..out.len() {
@@ -903,23 +904,144 @@ fn warp_row(src: &[u8], w: usize, h: usize, inv: &Matrix3<f64>, y: usize, row: &
             (ix[k], iy[k]) = (tx, ty);
             (fx[k], fy[k]) = ((sx - tx as f64) as f32, (sy - ty as f64) as f32);
         }
-        for (k, o) in out.iter_mut().enumerate() {
-            let (xa, xb) = (
-                ix[k].clamp(0, wm) as usize,
-                (ix[k] + 1).clamp(0, wm) as usize,
-            );
-            let (ya, yb) = (
-                iy[k].clamp(0, hm) as usize,
-                (iy[k] + 1).clamp(0, hm) as usize,
-            );
-            let at = |x: usize, y: usize| src[y * w + x] as f32;
-            let top = at(xa, ya) + fx[k] * (at(xb, ya) - at(xa, ya));
-            let bottom = at(xa, yb) + fx[k] * (at(xb, yb) - at(xa, yb));
-            let v = top + fy[k] * (bottom - top);
-            // v is in [0, 255]: round half up without a libm call.
-            *o = (v + 0.5) as u8;
+        let n = out.len();
+        #[allow(unused_mut)]
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: only with AVX2, which the CPU reports.
+            done = unsafe { taps_avx2(src, w, h, &ix[..n], &iy[..n], &fx[..n], &fy[..n], out) };
+        }
+        taps(
+            src,
+            w,
+            h,
+            &ix[done..n],
+            &iy[done..n],
+            &fx[done..n],
+            &fy[done..n],
+            &mut out[done..],
+        );
+    }
+}
+
+/// The bilinear blend of [`warp_row`] for the pixels of `out`: source pixel `(ix, iy)` and
+/// its right and lower neighbours (clamped to the image), weights `fx`, `fy`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn taps(
+    src: &[u8],
+    w: usize,
+    h: usize,
+    ix: &[i32],
+    iy: &[i32],
+    fx: &[f32],
+    fy: &[f32],
+    out: &mut [u8],
+) {
+    let (wm, hm) = (w as i32 - 1, h as i32 - 1);
+    for (k, o) in out.iter_mut().enumerate() {
+        let (xa, xb) = (
+            ix[k].clamp(0, wm) as usize,
+            (ix[k] + 1).clamp(0, wm) as usize,
+        );
+        let (ya, yb) = (
+            iy[k].clamp(0, hm) as usize,
+            (iy[k] + 1).clamp(0, hm) as usize,
+        );
+        let at = |x: usize, y: usize| src[y * w + x] as f32;
+        let top = at(xa, ya) + fx[k] * (at(xb, ya) - at(xa, ya));
+        let bottom = at(xa, yb) + fx[k] * (at(xb, yb) - at(xa, yb));
+        let v = top + fy[k] * (bottom - top);
+        // v is in [0, 255]: round half up without a libm call.
+        *o = (v + 0.5) as u8;
+    }
+}
+
+/// [`taps`] eight pixels at a time with AVX2 gathers, to the same bits; returns how many
+/// pixels of `out` it did (a multiple of 8; [`taps`] does the rest). One 32-bit gather per
+/// row reads both horizontal taps. A column clamp is folded into the weight: left of the
+/// image both taps are column 0 (weight 0 on column 1 gives exactly that value), right of it
+/// both are column w − 1 (weight 1 on it, from column w − 2: exact, the taps are integers);
+/// rows are clamped as they are. A group whose gather would read past the end of `src` (the
+/// last row's last columns) is left to [`taps`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn taps_avx2(
+    src: &[u8],
+    w: usize,
+    h: usize,
+    ix: &[i32],
+    iy: &[i32],
+    fx: &[f32],
+    fy: &[f32],
+    out: &mut [u8],
+) -> usize {
+    use std::arch::x86_64::*;
+    let n = out.len();
+    assert!(ix.len() == n && iy.len() == n && fx.len() == n && fy.len() == n);
+    if w < 2 || h < 1 || src.len() != w * h || src.len() > i32::MAX as usize {
+        return 0;
+    }
+    let mut done = 0;
+    // SAFETY (whole block): loads of 8 values at `done` < n − 7 from slices of length n; the
+    // gathers read 4 bytes at offsets checked to be <= src.len() − 4; stores of 8 bytes into
+    // `out` at `done`; AVX2 is enabled here and checked by the caller.
+    unsafe {
+        let zero = _mm256_setzero_si256();
+        let (one, half) = (_mm256_set1_ps(1.0), _mm256_set1_ps(0.5));
+        let (wv, last_col, last_row) = (
+            _mm256_set1_epi32(w as i32),
+            _mm256_set1_epi32(w as i32 - 2),
+            _mm256_set1_epi32(h as i32 - 1),
+        );
+        let limit = _mm256_set1_epi32(src.len() as i32 - 4);
+        let byte = _mm256_set1_epi32(0xff);
+        let base = src.as_ptr() as *const i32;
+        while done + 8 <= n {
+            let x = _mm256_loadu_si256(ix.as_ptr().add(done) as *const __m256i);
+            let y = _mm256_loadu_si256(iy.as_ptr().add(done) as *const __m256i);
+            let mut wx = _mm256_loadu_ps(fx.as_ptr().add(done));
+            let wy = _mm256_loadu_ps(fy.as_ptr().add(done));
+            let left = _mm256_cmpgt_epi32(zero, x);
+            let right = _mm256_cmpgt_epi32(x, last_col);
+            wx = _mm256_blendv_ps(wx, _mm256_setzero_ps(), _mm256_castsi256_ps(left));
+            wx = _mm256_blendv_ps(wx, one, _mm256_castsi256_ps(right));
+            let xc = _mm256_min_epi32(_mm256_max_epi32(x, zero), last_col);
+            let clamp_row = |r: __m256i| _mm256_min_epi32(_mm256_max_epi32(r, zero), last_row);
+            let ya = clamp_row(y);
+            let yb = clamp_row(_mm256_add_epi32(y, _mm256_set1_epi32(1)));
+            let oa = _mm256_add_epi32(_mm256_mullo_epi32(ya, wv), xc);
+            let ob = _mm256_add_epi32(_mm256_mullo_epi32(yb, wv), xc);
+            let past =
+                _mm256_or_si256(_mm256_cmpgt_epi32(oa, limit), _mm256_cmpgt_epi32(ob, limit));
+            if _mm256_movemask_epi8(past) != 0 {
+                break;
+            }
+            let ga = _mm256_i32gather_epi32::<1>(base, oa);
+            let gb = _mm256_i32gather_epi32::<1>(base, ob);
+            let tap = |g: __m256i, s: i32| {
+                _mm256_cvtepi32_ps(_mm256_and_si256(
+                    _mm256_srlv_epi32(g, _mm256_set1_epi32(s)),
+                    byte,
+                ))
+            };
+            let lerp = |a: __m256i| {
+                let (a0, a1) = (tap(a, 0), tap(a, 8));
+                _mm256_add_ps(a0, _mm256_mul_ps(wx, _mm256_sub_ps(a1, a0)))
+            };
+            let (top, bottom) = (lerp(ga), lerp(gb));
+            let v = _mm256_add_ps(top, _mm256_mul_ps(wy, _mm256_sub_ps(bottom, top)));
+            let r = _mm256_cvttps_epi32(_mm256_add_ps(v, half));
+            // 8 x i32 in 0..=255 → 8 bytes.
+            let p16 = _mm_packus_epi32(_mm256_castsi256_si128(r), _mm256_extracti128_si256::<1>(r));
+            let p8 = _mm_packus_epi16(p16, p16);
+            _mm_storel_epi64(out.as_mut_ptr().add(done) as *mut __m128i, p8);
+            done += 8;
         }
     }
+    done
 }
 
 fn to_array(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
@@ -987,7 +1109,7 @@ mod tests {
         let pool: Vec<[u64; 4]> = (0..8)
             .map(|_| std::array::from_fn(|_| rng.random()))
             .collect();
-        let mut feature = |rng: &mut ChaCha8Rng| {
+        let feature = |rng: &mut ChaCha8Rng| {
             let mut bits = pool[rng.random_range(0..8)];
             for _ in 0..rng.random_range(0..3) {
                 bits[rng.random_range(0..4)] ^= 1 << rng.random_range(0..64);
@@ -1072,6 +1194,66 @@ mod tests {
     struct BriefLike {
         at: (u32, u32),
         dist: Vec<u32>,
+    }
+
+    /// The AVX2 blend gives the portable one's bits, on positions inside, across and far
+    /// outside every edge (the clamps), on an image whose last row ends the buffer.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_taps_equal_the_portable_ones() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            eprintln!("no AVX2 here: nothing to compare");
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (w, h) = (37, 23);
+        let src: Vec<u8> = (0..w * h).map(|_| rng.random()).collect();
+        let n = 4000;
+        let ix: Vec<i32> = (0..n)
+            .map(|_| rng.random_range(-2..=w as i32 + 1))
+            .collect();
+        let iy: Vec<i32> = (0..n)
+            .map(|_| rng.random_range(-2..=h as i32 + 1))
+            .collect();
+        let fx: Vec<f32> = (0..n).map(|_| rng.random()).collect();
+        let fy: Vec<f32> = (0..n).map(|_| rng.random()).collect();
+        let mut want = vec![0u8; n];
+        taps(&src, w, h, &ix, &iy, &fx, &fy, &mut want);
+        let mut got = vec![0u8; n];
+        let (mut at, mut vector) = (0, 0);
+        // In groups as warp_row calls it: the vector part, then the rest.
+        while at < n {
+            let end = (at + 64).min(n);
+            let r = at..end;
+            // SAFETY: AVX2 is present (checked above).
+            let done = unsafe {
+                taps_avx2(
+                    &src,
+                    w,
+                    h,
+                    &ix[r.clone()],
+                    &iy[r.clone()],
+                    &fx[r.clone()],
+                    &fy[r.clone()],
+                    &mut got[r],
+                )
+            };
+            vector += done;
+            let r = at + done..end;
+            taps(
+                &src,
+                w,
+                h,
+                &ix[r.clone()],
+                &iy[r.clone()],
+                &fx[r.clone()],
+                &fy[r.clone()],
+                &mut got[r],
+            );
+            at = end;
+        }
+        assert_eq!(got, want);
+        assert!(vector > n / 4, "the vector part did {vector} of {n} pixels");
     }
 
     #[test]
