@@ -53,7 +53,7 @@ MODEL_RUN ?= runs/demo
 DFTRAIN = $(CARGO) run --quiet --locked -p deepfly-train --bin dftrain --
 model:
 	# A finished dataset has its manifest; an interrupted one resumes.
-	test -f datasets/synth-1500/manifest.json || $(DFTRAIN) data synth --env all --count 1500 --seed 11 -o datasets/synth-1500 --val-every 10
+	test -f datasets/synth-6000/manifest.json || $(DFTRAIN) data synth --env all --count 6000 --seed 11 -o datasets/synth-6000 --val-every 10
 	@test ! -e $(MODEL_RUN) || { echo "$(MODEL_RUN) exists: move it away or set MODEL_RUN=..."; exit 1; }
 	$(DFTRAIN) fit configs/demo.toml --run $(MODEL_RUN)
 	mkdir -p models
