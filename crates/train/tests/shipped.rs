@@ -68,7 +68,7 @@ fn shipped_model_beats_every_constant_on_unseen_maps() {
         })
         .sum::<f64>()
         / targets.len() as f64;
-    // Measured: 0.234 against 0.370 (models/README.md).
+    // Measured: 0.202 against 0.370 (models/README.md).
     assert!(
         stats.loss < 0.8 * constant_loss,
         "loss {} vs best constant {constant_loss}",
@@ -76,7 +76,7 @@ fn shipped_model_beats_every_constant_on_unseen_maps() {
     );
 
     // Not asserted, printed: the constant's waypoint (the centre of its biggest decoded box)
-    // succeeds nearly as often as the model's (0.577 against 0.654; models/README.md).
+    // succeeds nearly as often as the model's (0.577 against 0.692; models/README.md).
     let constant: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
     let constant_ok = ids
         .iter()
