@@ -48,7 +48,7 @@ unit:
 sample:
 	$(CARGO) run -p deepfly-train --bin dftrain -- data synth --env all --count 30 --seed 8 -o datasets/sample --val-every 6 --unlabelled 4 --force
 
-# Re-creates models/ (models/README.md): 1,500 synthetic maps, configs/demo.toml, export, eval.
+# Re-creates models/ (models/README.md): 6,000 synthetic maps, configs/demo.toml, export, eval.
 MODEL_RUN ?= runs/demo
 DFTRAIN = $(CARGO) run --quiet --locked -p deepfly-train --bin dftrain --
 model:
