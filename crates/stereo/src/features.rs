@@ -162,10 +162,15 @@ pub struct Feature {
 impl Feature {
     /// Hamming distance between two descriptors (0..=256).
     pub fn hamming(&self, other: &Feature) -> u32 {
-        (0..4)
-            .map(|i| (self.bits[i] ^ other.bits[i]).count_ones())
-            .sum()
+        hamming_bits(&self.bits, &other.bits)
     }
+}
+
+/// Hamming distance between two 256-bit descriptors. Always inlined, so that a caller compiled
+/// for the popcount instruction (the rectifier's multiversioned search) counts with it.
+#[inline(always)]
+pub fn hamming_bits(a: &[u64; 4], b: &[u64; 4]) -> u32 {
+    (0..4).map(|i| (a[i] ^ b[i]).count_ones()).sum()
 }
 
 /// BRIEF descriptors of `points` from the image's box means ([`box5_means`]) and 256 tests,

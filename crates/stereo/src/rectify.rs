@@ -286,7 +286,7 @@ fn two_smallest(
 ) -> (u64, u64) {
     let (mut k1, mut k2) = (u64::MAX, u64::MAX);
     for ((&x, c), &j) in xs.iter().zip(cand).zip(idx) {
-        let h = (0..4).map(|i| (bits[i] ^ c[i]).count_ones()).sum::<u32>();
+        let h = features::hamming_bits(bits, c);
         let h = if (x - fx).abs() > max_dx { u32::MAX } else { h };
         let key = (h as u64) << 32 | j as u64;
         let (lo, hi) = (k1.min(key), k1.max(key));
@@ -1220,37 +1220,19 @@ mod tests {
         let mut want = vec![0u8; n];
         taps(&src, w, h, &ix, &iy, &fx, &fy, &mut want);
         let mut got = vec![0u8; n];
-        let (mut at, mut vector) = (0, 0);
+        // Positions `r`, as warp_row hands them over.
+        let at =
+            |r: std::ops::Range<usize>| (&ix[r.clone()], &iy[r.clone()], &fx[r.clone()], &fy[r]);
+        let mut vector = 0;
         // In groups as warp_row calls it: the vector part, then the rest.
-        while at < n {
-            let end = (at + 64).min(n);
-            let r = at..end;
+        for start in (0..n).step_by(64) {
+            let end = (start + 64).min(n);
+            let (x, y, wx, wy) = at(start..end);
             // SAFETY: AVX2 is present (checked above).
-            let done = unsafe {
-                taps_avx2(
-                    &src,
-                    w,
-                    h,
-                    &ix[r.clone()],
-                    &iy[r.clone()],
-                    &fx[r.clone()],
-                    &fy[r.clone()],
-                    &mut got[r],
-                )
-            };
+            let done = unsafe { taps_avx2(&src, w, h, x, y, wx, wy, &mut got[start..end]) };
             vector += done;
-            let r = at + done..end;
-            taps(
-                &src,
-                w,
-                h,
-                &ix[r.clone()],
-                &iy[r.clone()],
-                &fx[r.clone()],
-                &fy[r.clone()],
-                &mut got[r],
-            );
-            at = end;
+            let (x, y, wx, wy) = at(start + done..end);
+            taps(&src, w, h, x, y, wx, wy, &mut got[start + done..end]);
         }
         assert_eq!(got, want);
         assert!(vector > n / 4, "the vector part did {vector} of {n} pixels");
