@@ -565,121 +565,185 @@ fn speckles_with(
 /// edge of the right image continue the estimate to their right. A map with no estimate at
 /// all is filled with 0.
 pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
+    fill_with(disp, occluded, w, h, has_avx2());
+}
+
+/// [`fill`], choosing the holes' values eight at a time with AVX2 where `avx2` (the CPU
+/// must have it) and with the portable lanes otherwise (same results).
+fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool) {
     if disp.iter().all(|d| d.is_nan()) {
         disp.fill(0.0);
         return;
     }
-    // Holes row by row (the candidate table is in this order).
-    let mut holes = Vec::new();
-    let mut row_start = Vec::with_capacity(h + 1);
-    // Columns of the holes too (no division per hole later).
+    // The holes' columns row by row (the candidate tables are in this order).
     let mut hole_x = Vec::new();
-    for (y, row) in disp.chunks_exact(w).enumerate() {
-        row_start.push(holes.len());
-        for (x, d) in row.iter().enumerate() {
-            if d.is_nan() {
-                holes.push((y * w + x) as u32);
-                hole_x.push(x as u32);
-            }
-        }
+    let mut row_start = Vec::with_capacity(h + 1);
+    for row in disp.chunks_exact(w) {
+        row_start.push(hole_x.len());
+        hole_x.extend((0..w as u32).filter(|&x| row[x as usize].is_nan()));
     }
-    row_start.push(holes.len());
-    if holes.is_empty() {
+    row_start.push(hole_x.len());
+    if hole_x.is_empty() {
         return;
     }
-    // One sweep per direction, the eight in parallel; `carry[x]` is the last estimate met on
-    // the line through x. A row of carries is computed branch-free (holes are NaN, so they
-    // keep the carried value), then read at the row's holes into the sweep's candidates.
-    let dirs: [(isize, isize); 8] = [
-        (1, 0),
-        (-1, 0),
-        (0, 1),
-        (0, -1),
-        (1, 1),
-        (-1, -1),
-        (1, -1),
-        (-1, 1),
-    ];
+    // The six sweeps that cross rows, in parallel; `carry[x]` is the last estimate met on the
+    // line through x. A row of carries is computed branch-free (holes are NaN, so they keep
+    // the carried value), then read at the row's holes into the sweep's candidates. (The two
+    // along a row are read from the row itself in `fill_row`.)
     let src: &[f32] = disp;
-    let sweeps: Vec<Vec<f32>> = dirs
+    let sweeps: Vec<Vec<f32>> = CROSS_DIRS
         .par_iter()
-        .map(|&(dx, dy)| {
-            let mut col = vec![NONE; holes.len()];
-            let mut carry = vec![NONE; w + 2];
-            let mut next = vec![NONE; w + 2];
-            for yi in 0..h {
-                let y = if dy >= 0 { yi } else { h - 1 - yi };
-                let row = &src[y * w..(y + 1) * w];
-                let row_holes = &holes[row_start[y]..row_start[y + 1]];
-                if dy == 0 {
-                    // Along the row itself.
-                    let mut last = NONE;
-                    let n = &mut next[1..w + 1];
-                    if dx > 0 {
-                        for x in 0..w {
-                            n[x] = last;
-                            last = if row[x].is_nan() { last } else { row[x] };
-                        }
-                    } else {
-                        for x in (0..w).rev() {
-                            n[x] = last;
-                            last = if row[x].is_nan() { last } else { row[x] };
-                        }
-                    }
-                    for (i, &p) in row_holes.iter().enumerate() {
-                        col[row_start[y] + i] = n[p as usize - y * w];
-                    }
-                    continue;
-                }
-                // From the previous row (in sweep order), shifted by dx: carry is padded by
-                // one NONE on each side, so position x reads carry[1 + x - dx].
-                let from = &carry[(1 - dx) as usize..(1 - dx) as usize + w];
-                for (i, &p) in row_holes.iter().enumerate() {
-                    col[row_start[y] + i] = from[p as usize - y * w];
-                }
-                for ((n, &c), &d) in next[1..w + 1].iter_mut().zip(from).zip(row) {
-                    *n = if d.is_nan() { c } else { d };
-                }
-                std::mem::swap(&mut carry, &mut next);
-            }
-            col
-        })
+        .map(|&dir| sweep(src, w, h, &hole_x, &row_start, dir))
         .collect();
-    let values: Vec<f32> = holes
-        .par_iter()
-        .zip(&hole_x)
+    // Every hole of a row from its eight candidates, rows in parallel (the sweeps read the
+    // map before any hole was written).
+    disp.par_chunks_mut(w)
+        .zip(occluded.par_chunks(w))
         .enumerate()
-        .map(|(i, (&p, &x))| {
-            let p = p as usize;
-            let c: [f32; 8] = std::array::from_fn(|k| sweeps[k][i]);
-            // Near the left edge a surface whose disparity exceeds the column leaves the right
-            // image, so it could not be matched: continue the nearest estimate on its right
-            // (direction 1 sweeps right to left) rather than guess from the background.
-            let right = c[1];
-            if !right.is_nan() && right >= x as f32 {
-                return right;
+        .for_each_init(Vec::new, |along, (y, (row, occ))| {
+            let r = row_start[y]..row_start[y + 1];
+            if !r.is_empty() {
+                let cross = std::array::from_fn(|k| &sweeps[k][r.clone()]);
+                fill_row(row, occ, &hole_x[r.clone()], cross, along, avx2);
             }
-            let n = c.iter().filter(|d| !d.is_nan()).count();
-            if n == 0 {
-                return 0.0;
+        });
+}
+
+/// One of [`fill`]'s sweeps across rows in direction `(dx, dy)`: for each hole (`hole_x`,
+/// rows starting at `row_start`), the last estimate met on the line through it.
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn sweep(
+    src: &[f32],
+    w: usize,
+    h: usize,
+    hole_x: &[u32],
+    row_start: &[usize],
+    (dx, dy): (isize, isize),
+) -> Vec<f32> {
+    let mut col = vec![NONE; hole_x.len()];
+    let mut carry = vec![NONE; w + 2];
+    let mut next = vec![NONE; w + 2];
+    for yi in 0..h {
+        let y = if dy >= 0 { yi } else { h - 1 - yi };
+        let row = &src[y * w..(y + 1) * w];
+        let row_holes = &hole_x[row_start[y]..row_start[y + 1]];
+        // From the previous row (in sweep order), shifted by dx: carry is padded by one NONE
+        // on each side, so position x reads carry[1 + x - dx].
+        let from = &carry[(1 - dx) as usize..(1 - dx) as usize + w];
+        for (c, &x) in col[row_start[y]..].iter_mut().zip(row_holes) {
+            *c = from[x as usize];
+        }
+        for ((n, &c), &d) in next[1..w + 1].iter_mut().zip(from).zip(row) {
+            *n = if d.is_nan() { c } else { d };
+        }
+        std::mem::swap(&mut carry, &mut next);
+    }
+    col
+}
+
+/// The directions of [`fill`]'s sweeps that cross rows, (dx, dy) per row step; with the two
+/// along the row (from the left, from the right) first, they give the candidate order
+/// (which the sorting network's result does not depend on, but keeping one order keeps
+/// ties of 0.0 and −0.0 where they were).
+const CROSS_DIRS: [(isize, isize); 6] = [(0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)];
+
+/// The holes `xs` (ascending columns) of one row: the nearest estimates on the left and on
+/// the right are read from the row (a hole's neighbour is either an estimate or a hole with
+/// the same candidate), then with the six `cross` candidates each hole's value is chosen
+/// eight holes at a time ([`fill_lanes_avx2`] where `avx2`, else [`fill_lanes`]). `along`:
+/// scratch.
+fn fill_row(
+    row: &mut [f32],
+    occ: &[bool],
+    xs: &[u32],
+    cross: [&[f32]; 6],
+    along: &mut Vec<f32>,
+    avx2: bool,
+) {
+    let (n, w) = (xs.len(), row.len());
+    along.clear();
+    along.resize(2 * n, NONE);
+    let (left, right) = along.split_at_mut(n);
+    for (i, &x) in xs.iter().enumerate() {
+        let x = x as usize;
+        left[i] = match x {
+            0 => NONE,
+            _ if row[x - 1].is_nan() => left[i - 1],
+            _ => row[x - 1],
+        };
+    }
+    for (i, &x) in xs.iter().enumerate().rev() {
+        let x = x as usize;
+        right[i] = match x + 1 {
+            e if e == w => NONE,
+            e if row[e].is_nan() => right[i + 1],
+            e => row[e],
+        };
+    }
+    const L: usize = 8;
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        let (left, right) = (&*left, &*right);
+        while done + L <= n {
+            let i = done..done + L;
+            let c: [&[f32]; 8] = std::array::from_fn(|k| match k {
+                0 => &left[i.clone()],
+                1 => &right[i.clone()],
+                k => &cross[k - 2][i.clone()],
+            });
+            let xs = &xs[i];
+            let o = std::array::from_fn(|l| occ[xs[l] as usize]);
+            // SAFETY: only called when the CPU reports AVX2; every slice holds 8 values.
+            let v = unsafe { fill_lanes_avx2(c, o, xs) };
+            for (&x, v) in xs.iter().zip(v) {
+                row[x as usize] = v;
             }
-            // Missing candidates sort last.
-            let v = sort8(c.map(|d| if d.is_nan() { f32::INFINITY } else { d }));
-            if occluded[p] {
-                v[1.min(n - 1)]
-            } else {
-                v[n / 2]
-            }
-        })
-        .collect();
-    for (&p, v) in holes.iter().zip(values) {
-        disp[p as usize] = v;
+            done += L;
+        }
+    }
+    let _ = avx2;
+    for i0 in (done..n).step_by(L) {
+        let m = (n - i0).min(L);
+        let mut c = [[NONE; L]; 8];
+        c[0][..m].copy_from_slice(&left[i0..i0 + m]);
+        c[1][..m].copy_from_slice(&right[i0..i0 + m]);
+        for (lane, s) in c[2..].iter_mut().zip(&cross) {
+            lane[..m].copy_from_slice(&s[i0..i0 + m]);
+        }
+        let mut o = [false; L];
+        let mut xf = [0f32; L];
+        for l in 0..m {
+            o[l] = occ[xs[i0 + l] as usize];
+            xf[l] = xs[i0 + l] as f32;
+        }
+        let v = fill_lanes(c, o, xf);
+        for l in 0..m {
+            row[xs[i0 + l] as usize] = v[l];
+        }
     }
 }
 
-/// Sorts 8 values (no NaN) with Batcher's 19-comparator network, branch-free.
-#[inline(always)]
-fn sort8(mut v: [f32; 8]) -> [f32; 8] {
+/// [`fill_lanes`] on 8 holes with AVX2 intrinsics (the compiler leaves the portable lanes
+/// scalar): `c` the eight candidate slices (8 values each), `occ` and `xs` the holes' flags
+/// and columns. Bit-identical: `min_ps(a, b)` is `a < b ? a : b` and `max_ps(b, a)` is
+/// `b > a ? b : a`, the portable compare-exchange.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn fill_lanes_avx2(c: [&[f32]; 8], occ: [bool; 8], xs: &[u32]) -> [f32; 8] {
+    use std::arch::x86_64::*;
+    assert!(c.iter().all(|s| s.len() == 8) && xs.len() == 8);
+    let inf = _mm256_set1_ps(f32::INFINITY);
+    let mut v = [inf; 8];
+    let mut n = _mm256_setzero_si256();
+    for (v, s) in v.iter_mut().zip(c) {
+        // SAFETY: 8 values, checked above.
+        let a = unsafe { _mm256_loadu_ps(s.as_ptr()) };
+        let found = _mm256_cmp_ps::<_CMP_ORD_Q>(a, a);
+        // The mask is -1 per lane found.
+        n = _mm256_sub_epi32(n, _mm256_castps_si256(found));
+        *v = _mm256_blendv_ps(inf, a, found);
+    }
     const NET: [(usize, usize); 19] = [
         (0, 1),
         (2, 3),
@@ -703,10 +767,118 @@ fn sort8(mut v: [f32; 8]) -> [f32; 8] {
     ];
     for (i, j) in NET {
         let (a, b) = (v[i], v[j]);
-        v[i] = if a < b { a } else { b };
-        v[j] = if a < b { b } else { a };
+        v[i] = _mm256_min_ps(a, b);
+        v[j] = _mm256_max_ps(b, a);
     }
-    v
+    let one = _mm256_set1_epi32(1);
+    let occ = _mm256_setr_epi32(
+        -(occ[0] as i32),
+        -(occ[1] as i32),
+        -(occ[2] as i32),
+        -(occ[3] as i32),
+        -(occ[4] as i32),
+        -(occ[5] as i32),
+        -(occ[6] as i32),
+        -(occ[7] as i32),
+    );
+    let idx = _mm256_blendv_epi8(
+        _mm256_srli_epi32::<1>(n),
+        _mm256_and_si256(_mm256_cmpgt_epi32(n, one), one),
+        occ,
+    );
+    let mut s = v[0];
+    for (j, &lane) in v.iter().enumerate().skip(1) {
+        let pick = _mm256_cmpeq_epi32(idx, _mm256_set1_epi32(j as i32));
+        s = _mm256_blendv_ps(s, lane, _mm256_castsi256_ps(pick));
+    }
+    let none = _mm256_cmpeq_epi32(n, _mm256_setzero_si256());
+    s = _mm256_andnot_ps(_mm256_castsi256_ps(none), s);
+    // SAFETY: 8 values each, checked above.
+    let (right, x) = unsafe {
+        (
+            _mm256_loadu_ps(c[1].as_ptr()),
+            _mm256_cvtepi32_ps(_mm256_loadu_si256(xs.as_ptr().cast())),
+        )
+    };
+    // False where there is no estimate on the right (NaN).
+    let edge = _mm256_cmp_ps::<_CMP_GE_OQ>(right, x);
+    s = _mm256_blendv_ps(s, right, edge);
+    let mut out = [0f32; 8];
+    // SAFETY: 8 values.
+    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
+    out
+}
+
+/// A compare-exchange on `L` lanes at once: min to `a`, max to `b` (`x < y`, so it compiles
+/// to the vector min and max instructions, whose choice on ties it shares).
+#[inline(always)]
+fn cx<const L: usize>(a: &mut [f32; L], b: &mut [f32; L]) {
+    for k in 0..L {
+        let (x, y) = (a[k], b[k]);
+        a[k] = if x < y { x } else { y };
+        b[k] = if x < y { y } else { x };
+    }
+}
+
+/// [`fill`]'s choice for `L` holes at once (lane i of every input is one hole): `c` the eight
+/// candidates (NaN = none; 0 from the left, 1 from the right), `occ` whether the hole is
+/// occluded, `x` its column. Missing candidates sort last ([`sort8`]'s network on lanes).
+#[inline(always)]
+fn fill_lanes<const L: usize>(c: [[f32; L]; 8], occ: [bool; L], x: [f32; L]) -> [f32; L] {
+    let right = c[1];
+    let mut n = [0u32; L];
+    let mut v = c;
+    for lane in v.iter_mut() {
+        for (k, d) in lane.iter_mut().enumerate() {
+            n[k] += !d.is_nan() as u32;
+            if d.is_nan() {
+                *d = f32::INFINITY;
+            }
+        }
+    }
+    let [v0, v1, v2, v3, v4, v5, v6, v7] = &mut v;
+    cx(v0, v1);
+    cx(v2, v3);
+    cx(v4, v5);
+    cx(v6, v7);
+    cx(v0, v2);
+    cx(v1, v3);
+    cx(v4, v6);
+    cx(v5, v7);
+    cx(v1, v2);
+    cx(v5, v6);
+    cx(v0, v4);
+    cx(v1, v5);
+    cx(v2, v6);
+    cx(v3, v7);
+    cx(v2, v4);
+    cx(v3, v5);
+    cx(v1, v2);
+    cx(v3, v4);
+    cx(v5, v6);
+    let mut out = [0f32; L];
+    for k in 0..L {
+        // Occluded: the second lowest (background, but not a single outlier); else the
+        // median.
+        let idx = if occ[k] { (n[k] > 1) as u32 } else { n[k] / 2 };
+        let mut s = v[0][k];
+        for (j, lane) in v.iter().enumerate().skip(1) {
+            if idx == j as u32 {
+                s = lane[k];
+            }
+        }
+        if n[k] == 0 {
+            s = 0.0;
+        }
+        // Near the left edge a surface whose disparity exceeds the column leaves the right
+        // image, so it could not be matched: continue the nearest estimate on its right
+        // rather than guess from the background.
+        if !right[k].is_nan() && right[k] >= x[k] {
+            s = right[k];
+        }
+        out[k] = s;
+    }
+    out
 }
 
 /// Median of 9 by the classic 19 compare-exchange network (Paeth), branch-free.
@@ -786,14 +958,6 @@ fn median_row(disp: &[f32], w: usize, h: usize, y: usize, row: &mut [f32]) {
 /// each compare-exchange.
 #[inline(always)]
 fn median9_lanes<const L: usize>(mut p: [[f32; L]; 9]) -> [f32; L] {
-    #[inline(always)]
-    fn cx<const L: usize>(a: &mut [f32; L], b: &mut [f32; L]) {
-        for k in 0..L {
-            let (x, y) = (a[k], b[k]);
-            a[k] = if x < y { x } else { y };
-            b[k] = if x < y { y } else { x };
-        }
-    }
     let [p0, p1, p2, p3, p4, p5, p6, p7, p8] = &mut p;
     cx(p1, p2);
     cx(p4, p5);
@@ -1018,6 +1182,193 @@ fn weighted_median9_keys<const L: usize>(mut k: [[u32; L]; 9]) -> [u32; L] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Sorts 8 values (no NaN) with Batcher's 19-comparator network, branch-free.
+    #[inline(always)]
+    fn sort8(mut v: [f32; 8]) -> [f32; 8] {
+        const NET: [(usize, usize); 19] = [
+            (0, 1),
+            (2, 3),
+            (4, 5),
+            (6, 7),
+            (0, 2),
+            (1, 3),
+            (4, 6),
+            (5, 7),
+            (1, 2),
+            (5, 6),
+            (0, 4),
+            (1, 5),
+            (2, 6),
+            (3, 7),
+            (2, 4),
+            (3, 5),
+            (1, 2),
+            (3, 4),
+            (5, 6),
+        ];
+        for (i, j) in NET {
+            let (a, b) = (v[i], v[j]);
+            v[i] = if a < b { a } else { b };
+            v[j] = if a < b { b } else { a };
+        }
+        v
+    }
+
+    /// The first implementation of [`fill`], one sweep of the whole map per direction and
+    /// one hole at a time: the reference for the row-wise vector version.
+    fn fill_reference(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
+        if disp.iter().all(|d| d.is_nan()) {
+            disp.fill(0.0);
+            return;
+        }
+        // Holes row by row (the candidate table is in this order).
+        let mut holes = Vec::new();
+        let mut row_start = Vec::with_capacity(h + 1);
+        // Columns of the holes too (no division per hole later).
+        let mut hole_x = Vec::new();
+        for (y, row) in disp.chunks_exact(w).enumerate() {
+            row_start.push(holes.len());
+            for (x, d) in row.iter().enumerate() {
+                if d.is_nan() {
+                    holes.push((y * w + x) as u32);
+                    hole_x.push(x as u32);
+                }
+            }
+        }
+        row_start.push(holes.len());
+        if holes.is_empty() {
+            return;
+        }
+        // One sweep per direction, the eight in parallel; `carry[x]` is the last estimate met on
+        // the line through x. A row of carries is computed branch-free (holes are NaN, so they
+        // keep the carried value), then read at the row's holes into the sweep's candidates.
+        let dirs: [(isize, isize); 8] = [
+            (1, 0),
+            (-1, 0),
+            (0, 1),
+            (0, -1),
+            (1, 1),
+            (-1, -1),
+            (1, -1),
+            (-1, 1),
+        ];
+        let src: &[f32] = disp;
+        let sweeps: Vec<Vec<f32>> = dirs
+            .par_iter()
+            .map(|&(dx, dy)| {
+                let mut col = vec![NONE; holes.len()];
+                let mut carry = vec![NONE; w + 2];
+                let mut next = vec![NONE; w + 2];
+                for yi in 0..h {
+                    let y = if dy >= 0 { yi } else { h - 1 - yi };
+                    let row = &src[y * w..(y + 1) * w];
+                    let row_holes = &holes[row_start[y]..row_start[y + 1]];
+                    if dy == 0 {
+                        // Along the row itself.
+                        let mut last = NONE;
+                        let n = &mut next[1..w + 1];
+                        if dx > 0 {
+                            for x in 0..w {
+                                n[x] = last;
+                                last = if row[x].is_nan() { last } else { row[x] };
+                            }
+                        } else {
+                            for x in (0..w).rev() {
+                                n[x] = last;
+                                last = if row[x].is_nan() { last } else { row[x] };
+                            }
+                        }
+                        for (i, &p) in row_holes.iter().enumerate() {
+                            col[row_start[y] + i] = n[p as usize - y * w];
+                        }
+                        continue;
+                    }
+                    // From the previous row (in sweep order), shifted by dx: carry is padded by
+                    // one NONE on each side, so position x reads carry[1 + x - dx].
+                    let from = &carry[(1 - dx) as usize..(1 - dx) as usize + w];
+                    for (i, &p) in row_holes.iter().enumerate() {
+                        col[row_start[y] + i] = from[p as usize - y * w];
+                    }
+                    for ((n, &c), &d) in next[1..w + 1].iter_mut().zip(from).zip(row) {
+                        *n = if d.is_nan() { c } else { d };
+                    }
+                    std::mem::swap(&mut carry, &mut next);
+                }
+                col
+            })
+            .collect();
+        let values: Vec<f32> = holes
+            .par_iter()
+            .zip(&hole_x)
+            .enumerate()
+            .map(|(i, (&p, &x))| {
+                let p = p as usize;
+                let c: [f32; 8] = std::array::from_fn(|k| sweeps[k][i]);
+                // Near the left edge a surface whose disparity exceeds the column leaves the right
+                // image, so it could not be matched: continue the nearest estimate on its right
+                // (direction 1 sweeps right to left) rather than guess from the background.
+                let right = c[1];
+                if !right.is_nan() && right >= x as f32 {
+                    return right;
+                }
+                let n = c.iter().filter(|d| !d.is_nan()).count();
+                if n == 0 {
+                    return 0.0;
+                }
+                // Missing candidates sort last.
+                let v = sort8(c.map(|d| if d.is_nan() { f32::INFINITY } else { d }));
+                if occluded[p] {
+                    v[1.min(n - 1)]
+                } else {
+                    v[n / 2]
+                }
+            })
+            .collect();
+        for (&p, v) in holes.iter().zip(values) {
+            disp[p as usize] = v;
+        }
+    }
+
+    #[test]
+    fn fill_equals_the_per_direction_reference() {
+        // Random maps with holes alone, in runs and in wide blocks (rows and columns wholly
+        // unmatched), some occluded, values with ties; sizes off the 8-lane grid.
+        let mut rng = 11u32;
+        let mut next = move || {
+            rng ^= rng << 13;
+            rng ^= rng >> 17;
+            rng ^= rng << 5;
+            rng
+        };
+        for &(w, h) in &[(37usize, 23usize), (64, 9), (1, 5), (9, 1), (200, 41)] {
+            for density in [0.05f32, 0.4, 0.9, 1.0] {
+                let mut d: Vec<f32> = (0..w * h).map(|_| (next() % 24) as f32 * 0.5).collect();
+                for (p, v) in d.iter_mut().enumerate() {
+                    let (x, y) = (p % w, p / w);
+                    let block = x % 17 < 6 && y % 11 < 4;
+                    if block || (next() % 1000) as f32 / 1000.0 < density {
+                        *v = NONE;
+                    }
+                }
+                // Keep at least one estimate (a map without any is the early return).
+                d[(next() as usize) % (w * h)] = 3.0;
+                let occ: Vec<bool> = (0..w * h).map(|_| next() % 3 == 0).collect();
+                let mut want = d.clone();
+                fill_reference(&mut want, &occ, w, h);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                for avx2 in [false, has_avx2()] {
+                    let mut got = d.clone();
+                    fill_with(&mut got, &occ, w, h, avx2);
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "{w}x{h}, density {density}, {avx2}"
+                    );
+                }
+            }
+        }
+    }
 
     /// The plain sequential flood fill, as reference for the two-half version.
     fn speckles_reference(disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
