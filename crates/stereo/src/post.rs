@@ -389,174 +389,143 @@ pub fn left_right_check_into(
         });
 }
 
-/// Calls `visit(q, qx, qy)` for the 4-neighbours inside the image of pixel `p` = (x, y).
-#[inline(always)]
-fn neighbours4(
-    p: usize,
-    x: usize,
-    y: usize,
-    w: usize,
-    h: usize,
-    visit: &mut impl FnMut(usize, usize, usize),
-) {
-    if x > 0 {
-        visit(p - 1, x - 1, y);
-    }
-    if x + 1 < w {
-        visit(p + 1, x + 1, y);
-    }
-    if y > 0 {
-        visit(p - w, x, y - 1);
-    }
-    if y + 1 < h {
-        visit(p + w, x, y + 1);
-    }
-}
-
-/// Seen flags, the flood-fill stack and a region's members.
-type SpeckleScratch = (Vec<bool>, Vec<(u32, u32)>, Vec<usize>);
-
 /// Removes connected regions (4-neighbours whose disparities differ by at most `max_diff`)
 /// smaller than `max_size` pixels: isolated blobs are usually wrong matches.
+///
+/// Connected components by union-find over row runs (a run: consecutive estimates of a row,
+/// each within `max_diff` of the last), the same regions a flood fill finds: runs are made
+/// row by row in parallel, joined where a pixel and the one above it are within `max_diff`,
+/// and the runs of small components cleared row by row in parallel.
 pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
     if max_size == 0 || w == 0 || h == 0 {
         return;
     }
-    // The two halves of the image in parallel; regions that reach the rows where the halves
-    // meet may continue across and are settled afterwards from those rows. Working memory is
-    // kept per thread (fresh memory would be page-faulted in every call).
+    // Per pixel: the run it belongs to (the index of the run's first pixel; NO_RUN where there
+    // is no estimate); per run start: its union-find parent and its component's size. Kept
+    // per thread: fresh memory would be page-faulted in every call.
     thread_local! {
-        static SCRATCH: std::cell::RefCell<SpeckleScratch> =
+        static RUNS: std::cell::RefCell<(Vec<u32>, Vec<u32>, Vec<u32>)> =
             const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
     }
-    let with_scratch = |f: &mut dyn FnMut(&mut SpeckleScratch)| crate::with_scratch(&SCRATCH, f);
-    let m = h / 2;
-    {
-        let (top, bottom) = disp.split_at_mut(m * w);
-        let half = |d: &mut [f32], rows: usize, defer_first: bool, defer_last: bool| {
-            with_scratch(&mut |(seen, stack, members)| {
-                seen.clear();
-                seen.resize(w * rows, false);
-                stack.clear();
-                members.clear();
-                let edges = (defer_first, defer_last);
-                speckles_with(d, w, rows, max_size, max_diff, edges, seen, stack, members);
-            })
-        };
-        rayon::join(
-            || half(top, m, false, true),
-            || half(bottom, h - m, m > 0, false),
-        );
-    }
-    if m == 0 {
-        return;
-    }
-    // Regions through the seam: from every pixel of its two rows, a fill over the whole image
-    // that stops once the region is big enough to keep. A fill that meets a pixel an earlier
-    // fill visited is in that (big, kept) region too: small regions are removed when their
-    // fill ends, so nothing else similar stays marked.
-    thread_local! {
-        static MARKS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
-    }
-    crate::with_scratch(&MARKS, |mark| {
-        with_scratch(&mut |(_, stack, members)| {
-            mark.clear();
-            mark.resize(w * h, 0);
-            let mut id = 0u32;
-            for start in (m - 1) * w..(m + 1).min(h) * w {
-                if mark[start] != 0 || disp[start].is_nan() {
+    const NO_RUN: u32 = u32::MAX;
+    assert!(w * h < NO_RUN as usize, "a map of under 2^32 pixels");
+    crate::with_scratch(&RUNS, |(run, parent, size)| {
+        // Every pixel's run, and every run start's parent and size, are written below before
+        // they are read: no need to clear what the last call left, nor (taking a prefix) to
+        // zero what a smaller map left.
+        let n = w * h;
+        for v in [&mut *run, &mut *parent, &mut *size] {
+            if v.len() < n {
+                v.resize(n, 0);
+            }
+        }
+        let (run, parent, size) = (&mut run[..n], &mut parent[..n], &mut size[..n]);
+        disp.par_chunks(w)
+            .zip(run.par_chunks_mut(w))
+            .zip(parent.par_chunks_mut(w).zip(size.par_chunks_mut(w)))
+            .enumerate()
+            .for_each(|(y, ((row, run), (parent, size)))| {
+                // The current run's first column (None after a pixel without an estimate).
+                let mut start: Option<usize> = None;
+                for x in 0..w {
+                    let d = row[x];
+                    let joins = start.is_some() && (d - row[x - 1]).abs() <= max_diff;
+                    if !joins {
+                        if let Some(s) = start {
+                            size[s] = (x - s) as u32;
+                        }
+                        if d.is_nan() {
+                            start = None;
+                            run[x] = NO_RUN;
+                            continue;
+                        }
+                        start = Some(x);
+                        parent[x] = (y * w + x) as u32;
+                    }
+                    run[x] = (y * w + start.unwrap_or(x)) as u32;
+                }
+                if let Some(s) = start {
+                    size[s] = (w - s) as u32;
+                }
+            });
+        // Join the runs of rows y − 1 and y wherever a pixel and the one above it agree: the
+        // two halves of the map in parallel (each only touches the runs of its rows), then
+        // the rows where they meet.
+        let join = |parent: &mut [u32], size: &mut [u32], base: usize, y: usize| {
+            let (above, here) = (&run[(y - 1) * w..y * w], &run[y * w..(y + 1) * w]);
+            let (da, dh) = (&disp[(y - 1) * w..y * w], &disp[y * w..(y + 1) * w]);
+            let mut last = (NO_RUN, NO_RUN);
+            for x in 0..w {
+                let pair = (above[x], here[x]);
+                if pair.0 == NO_RUN || pair.1 == NO_RUN || pair == last {
                     continue;
                 }
-                id += 1;
-                mark[start] = id;
-                stack.clear();
-                stack.push(((start % w) as u32, (start / w) as u32));
-                members.clear();
-                let mut big = false;
-                while let Some((x, y)) = stack.pop() {
-                    let (x, y) = (x as usize, y as usize);
-                    let p = y * w + x;
-                    members.push(p);
-                    if members.len() >= max_size {
-                        big = true;
-                        break;
-                    }
-                    let dp = disp[p];
-                    let mut visit = |q: usize, qx: usize, qy: usize| {
-                        if disp[q].is_nan() || (disp[q] - dp).abs() > max_diff {
-                            return;
-                        }
-                        if mark[q] == 0 {
-                            mark[q] = id;
-                            stack.push((qx as u32, qy as u32));
-                        } else if mark[q] != id {
-                            big = true;
-                        }
-                    };
-                    neighbours4(p, x, y, w, h, &mut visit);
-                    if big {
-                        break;
-                    }
-                }
-                if !big {
-                    for &p in members.iter() {
-                        disp[p] = NONE;
-                    }
+                if (dh[x] - da[x]).abs() <= max_diff {
+                    union(parent, size, base, pair.0, pair.1);
+                    last = pair;
                 }
             }
-        })
+        };
+        let m = h / 2;
+        {
+            let (p_top, p_bottom) = parent.split_at_mut(m * w);
+            let (s_top, s_bottom) = size.split_at_mut(m * w);
+            rayon::join(
+                || (1..m).for_each(|y| join(p_top, s_top, 0, y)),
+                || (m + 1..h).for_each(|y| join(p_bottom, s_bottom, m * w, y)),
+            );
+        }
+        if m >= 1 {
+            join(parent, size, 0, m);
+        }
+        // Clear the runs whose component is small (roots read only, so rows in parallel).
+        let (parent, size): (&[u32], &[u32]) = (parent, size);
+        let root = |mut r: u32| {
+            while parent[r as usize] != r {
+                r = parent[r as usize];
+            }
+            r as usize
+        };
+        disp.par_chunks_mut(w)
+            .zip(run.par_chunks(w))
+            .for_each(|(row, run)| {
+                let mut x = 0;
+                while x < w {
+                    let r = run[x];
+                    let mut end = x + 1;
+                    while end < w && run[end] == r {
+                        end += 1;
+                    }
+                    if r != NO_RUN && (size[root(r)] as usize) < max_size {
+                        row[x..end].fill(NONE);
+                    }
+                    x = end;
+                }
+            });
     });
 }
 
-/// Flood fills over a `w` x `h` map, removing regions smaller than `max_size`, except those
-/// with a pixel on the first (`defer.0`) or last (`defer.1`) row, which are left for the caller.
-#[allow(clippy::too_many_arguments)]
-fn speckles_with(
-    disp: &mut [f32],
-    w: usize,
-    h: usize,
-    max_size: usize,
-    max_diff: f32,
-    defer: (bool, bool),
-    seen: &mut [bool],
-    stack: &mut Vec<(u32, u32)>,
-    members: &mut Vec<usize>,
-) {
-    for y0 in 0..h {
-        for x0 in 0..w {
-            let start = y0 * w + x0;
-            if seen[start] || disp[start].is_nan() {
-                continue;
-            }
-            seen[start] = true;
-            stack.push((x0 as u32, y0 as u32));
-            members.clear();
-            let mut size = 0usize;
-            let mut deferred = false;
-            while let Some((x, y)) = stack.pop() {
-                let (x, y) = (x as usize, y as usize);
-                let p = y * w + x;
-                size += 1;
-                if size < max_size {
-                    members.push(p);
-                }
-                deferred |= (defer.0 && y == 0) || (defer.1 && y + 1 == h);
-                let dp = disp[p];
-                let mut visit = |q: usize, qx: usize, qy: usize| {
-                    if !seen[q] && !disp[q].is_nan() && (disp[q] - dp).abs() <= max_diff {
-                        seen[q] = true;
-                        stack.push((qx as u32, qy as u32));
-                    }
-                };
-                neighbours4(p, x, y, w, h, &mut visit);
-            }
-            if size < max_size && !deferred {
-                for &p in members.iter() {
-                    disp[p] = NONE;
-                }
-            }
+/// Union by size with path halving over run starts ([`remove_speckles`]); `parent` and
+/// `size` hold the entries from index `base` on.
+fn union(parent: &mut [u32], size: &mut [u32], base: usize, a: u32, b: u32) {
+    let mut find = |x: u32| {
+        let mut x = x as usize - base;
+        while parent[x] as usize != x + base {
+            let up = parent[parent[x] as usize - base];
+            parent[x] = up;
+            x = up as usize - base;
         }
+        x
+    };
+    let (mut ra, mut rb) = (find(a), find(b));
+    if ra == rb {
+        return;
     }
+    if size[ra] < size[rb] {
+        std::mem::swap(&mut ra, &mut rb);
+    }
+    parent[rb] = (ra + base) as u32;
+    size[ra] += size[rb];
 }
 
 /// Fills every pixel without an estimate (Hirschmüller 2008, §3.5): the nearest estimates in 8
@@ -1370,7 +1339,78 @@ mod tests {
         }
     }
 
-    /// The plain sequential flood fill, as reference for the two-half version.
+    /// Calls `visit(q, qx, qy)` for the 4-neighbours inside the image of pixel `p` = (x, y).
+    #[inline(always)]
+    fn neighbours4(
+        p: usize,
+        x: usize,
+        y: usize,
+        w: usize,
+        h: usize,
+        visit: &mut impl FnMut(usize, usize, usize),
+    ) {
+        if x > 0 {
+            visit(p - 1, x - 1, y);
+        }
+        if x + 1 < w {
+            visit(p + 1, x + 1, y);
+        }
+        if y > 0 {
+            visit(p - w, x, y - 1);
+        }
+        if y + 1 < h {
+            visit(p + w, x, y + 1);
+        }
+    }
+
+    /// The first implementation: flood fills over a `w` x `h` map, removing regions smaller than
+    /// `max_size` (the reference for the union-find version).
+    #[allow(clippy::too_many_arguments)]
+    fn speckles_with(
+        disp: &mut [f32],
+        w: usize,
+        h: usize,
+        max_size: usize,
+        max_diff: f32,
+        seen: &mut [bool],
+        stack: &mut Vec<(u32, u32)>,
+        members: &mut Vec<usize>,
+    ) {
+        for y0 in 0..h {
+            for x0 in 0..w {
+                let start = y0 * w + x0;
+                if seen[start] || disp[start].is_nan() {
+                    continue;
+                }
+                seen[start] = true;
+                stack.push((x0 as u32, y0 as u32));
+                members.clear();
+                let mut size = 0usize;
+                while let Some((x, y)) = stack.pop() {
+                    let (x, y) = (x as usize, y as usize);
+                    let p = y * w + x;
+                    size += 1;
+                    if size < max_size {
+                        members.push(p);
+                    }
+                    let dp = disp[p];
+                    let mut visit = |q: usize, qx: usize, qy: usize| {
+                        if !seen[q] && !disp[q].is_nan() && (disp[q] - dp).abs() <= max_diff {
+                            seen[q] = true;
+                            stack.push((qx as u32, qy as u32));
+                        }
+                    };
+                    neighbours4(p, x, y, w, h, &mut visit);
+                }
+                if size < max_size {
+                    for &p in members.iter() {
+                        disp[p] = NONE;
+                    }
+                }
+            }
+        }
+    }
+
     fn speckles_reference(disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
         let mut seen = vec![false; w * h];
         let (mut stack, mut members) = (Vec::new(), Vec::new());
@@ -1380,7 +1420,6 @@ mod tests {
             h,
             max_size,
             max_diff,
-            (false, false),
             &mut seen,
             &mut stack,
             &mut members,
@@ -1388,18 +1427,36 @@ mod tests {
     }
 
     #[test]
-    fn speckles_in_halves_equal_the_sequential_fill() {
-        // Random blobs of a few values, with holes, so that many regions cross the middle.
+    fn union_find_equals_the_flood_fill() {
+        // Random blobs of a few values, with holes, and smooth ramps with sub-pixel noise (so
+        // that many neighbours differ by about the threshold): regions of every shape.
         let mut rng = 9u32;
-        for (w, h) in [(37, 24), (50, 7), (13, 2), (8, 1), (120, 90)] {
-            let d: Vec<f32> = (0..w * h)
+        let mut next = move || {
+            rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            rng >> 16
+        };
+        for (w, h) in [(37, 24), (50, 7), (13, 2), (8, 1), (1, 9), (120, 90)] {
+            let blobs: Vec<f32> = (0..w * h)
                 .map(|_| {
-                    rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
-                    let v = (rng >> 16) % 7;
+                    let v = next() % 7;
                     if v == 6 { NONE } else { (v / 2) as f32 * 3.0 }
                 })
                 .collect();
-            for max_size in [2, 5, 30, 200] {
+            let ramps: Vec<f32> = (0..w * h)
+                .map(|p| {
+                    let (x, y) = (p % w, p / w);
+                    let noise = (next() % 1000) as f32 / 1000.0;
+                    if next() % 13 == 0 {
+                        NONE
+                    } else {
+                        ((x / 5 + y / 3) % 4) as f32 * 0.7 + noise
+                    }
+                })
+                .collect();
+            for (d, max_size) in [2, 5, 30, 200]
+                .into_iter()
+                .flat_map(|m| [(&blobs, m), (&ramps, m)])
+            {
                 let (mut a, mut b) = (d.clone(), d.clone());
                 remove_speckles(&mut a, w, h, max_size, 1.0);
                 speckles_reference(&mut b, w, h, max_size, 1.0);
