@@ -278,6 +278,8 @@ pub struct Matcher {
     /// Working copies of the map and the occlusion mask.
     disp: Vec<f32>,
     occluded: Vec<bool>,
+    /// The 3x3 median's output when the weighted median follows.
+    smoothed: Vec<f32>,
     /// The half-resolution matcher (coarse to fine), made on first use.
     coarse: Option<Box<Matcher>>,
     /// Its last dense map and width.
@@ -301,6 +303,7 @@ impl Matcher {
             pass_states: None,
             disp: Vec::new(),
             occluded: Vec::new(),
+            smoothed: Vec::new(),
             coarse: None,
             coarse_disp: Vec::new(),
             coarse_conf: Vec::new(),
@@ -483,18 +486,21 @@ impl Matcher {
         t.refine_ms = ms(t7);
         let t8 = Instant::now();
         // The map handed out is the only fresh allocation, besides the confidence.
-        let mut disp = if cfg.median {
-            let mut out = vec![0.0f32; w * h];
-            post::median3_into(disp, w, h, &mut out);
-            out
-        } else {
-            disp.clone()
-        };
-        if cfg.weighted_median {
-            let mut out = vec![0.0f32; w * h];
-            post::weighted_median(&disp, left.as_raw(), w, h, cfg.wm_sigma, &mut out);
-            disp = out;
+        let mut out = vec![0.0f32; w * h];
+        match (cfg.median, cfg.weighted_median) {
+            (true, true) => {
+                // Every value is written by the median.
+                self.smoothed.resize(w * h, 0.0);
+                post::median3_into(disp, w, h, &mut self.smoothed);
+                post::weighted_median(&self.smoothed, left.as_raw(), w, h, cfg.wm_sigma, &mut out);
+            }
+            (true, false) => post::median3_into(disp, w, h, &mut out),
+            (false, true) => {
+                post::weighted_median(disp, left.as_raw(), w, h, cfg.wm_sigma, &mut out)
+            }
+            (false, false) => out.copy_from_slice(disp),
         }
+        let disp = out;
         t.median_ms = ms(t8);
         t.post_ms = ms(t5);
         t.total_ms = ms(t0);

@@ -978,8 +978,12 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
             disp.par_iter()
                 .map(|&d| ((d.max(0.0) * scale + 0.5) as u32).min(65535) << 16),
         );
-        tmp.clear();
-        tmp.resize(w * h, 0);
+        // Every value is written by the horizontal pass: no need to clear what the last call
+        // left, nor (taking a prefix) to zero what a smaller map left.
+        if tmp.len() < w * h {
+            tmp.resize(w * h, 0);
+        }
+        let tmp = &mut tmp[..w * h];
         // Horizontal: rows are padded by edge replication so every pixel has 9 taps.
         tmp.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
             let mut d = Vec::with_capacity(w + 8);
