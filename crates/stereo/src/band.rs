@@ -1222,19 +1222,13 @@ pub fn fill_from_coarse(
     smooth: f32,
 ) {
     let ch = coarse.len() / cw;
-    disp.par_chunks_mut(w)
-        .zip(occluded.par_chunks(w))
+    // Which coarse pixels may be used, once per coarse pixel rather than per hole.
+    let mut trusted = vec![false; coarse.len()];
+    trusted
+        .par_chunks_mut(cw)
         .enumerate()
-        .for_each(|(y, (row, occ))| {
-            let fy = ((y as f32 - 0.5) / 2.0).clamp(0.0, (ch - 1) as f32);
-            let y0 = fy.floor() as usize;
-            let (y1, ty) = ((y0 + 1).min(ch - 1), fy - fy.floor());
-            let cy = (y / 2).min(ch - 1);
-            for (x, d) in row.iter_mut().enumerate() {
-                if !d.is_nan() || occ[x] {
-                    continue;
-                }
-                let cx = (x / 2).min(cw - 1);
+        .for_each(|(cy, row)| {
+            for (cx, t) in row.iter_mut().enumerate() {
                 if coarse_conf[cy * cw + cx] <= 0.0 {
                     continue;
                 }
@@ -1247,12 +1241,25 @@ pub fn fill_from_coarse(
                         hi = hi.max(*v);
                     }
                 }
-                if hi - lo > smooth {
+                *t = hi - lo <= smooth;
+            }
+        });
+    disp.par_chunks_mut(w)
+        .zip(occluded.par_chunks(w))
+        .enumerate()
+        .for_each(|(y, (row, occ))| {
+            // (Positions are >= 0, so truncation is the floor, without a libm call.)
+            let fy = ((y as f32 - 0.5) / 2.0).clamp(0.0, (ch - 1) as f32);
+            let y0 = fy as usize;
+            let (y1, ty) = ((y0 + 1).min(ch - 1), fy - y0 as f32);
+            let cy = (y / 2).min(ch - 1);
+            for (x, d) in row.iter_mut().enumerate() {
+                if !d.is_nan() || occ[x] || !trusted[cy * cw + (x / 2).min(cw - 1)] {
                     continue;
                 }
                 let fx = ((x as f32 - 0.5) / 2.0).clamp(0.0, (cw - 1) as f32);
-                let x0 = fx.floor() as usize;
-                let (x1, tx) = ((x0 + 1).min(cw - 1), fx - fx.floor());
+                let x0 = fx as usize;
+                let (x1, tx) = ((x0 + 1).min(cw - 1), fx - x0 as f32);
                 let top = coarse[y0 * cw + x0] * (1.0 - tx) + coarse[y0 * cw + x1] * tx;
                 let bot = coarse[y1 * cw + x0] * (1.0 - tx) + coarse[y1 * cw + x1] * tx;
                 *d = 2.0 * (top * (1.0 - ty) + bot * ty);

@@ -47,14 +47,20 @@ pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u
     let pw = w + 2 * rx;
     let px = img.as_raw();
     crate::with_scratch(&PAD, |pad| {
-        pad.resize(pw * (h + 2 * ry), 0);
+        // Every value is written below: taking a prefix, a smaller image (the coarse level)
+        // between two full ones costs no re-zeroing.
+        let n = pw * (h + 2 * ry);
+        if pad.len() < n {
+            pad.resize(n, 0);
+        }
+        let pad = &mut pad[..n];
         for (py, prow) in pad.chunks_mut(pw).enumerate() {
             let src = &px[py.saturating_sub(ry).min(h - 1) * w..][..w];
             prow[..rx].fill(src[0]);
             prow[rx..rx + w].copy_from_slice(src);
             prow[rx + w..].fill(src[w - 1]);
         }
-        out.clear();
+        // Every value is written by `census_row` (a kept buffer of this size is not zeroed).
         out.resize(w * h, 0);
         let pad: &[u8] = pad;
         out.par_chunks_mut(w)
