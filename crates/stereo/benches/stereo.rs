@@ -233,8 +233,10 @@ fn main() {
         ));
     }
     // Peak memory of one whole `dfinfer disparity` process at 640x368x64 (VmHWM), when the
-    // release binary exists (make bench builds it first).
-    let dfinfer = root.join("target/release/dfinfer");
+    // release binary exists (make bench builds it first), in CARGO_TARGET_DIR when that is set.
+    let dfinfer = std::env::var_os("CARGO_TARGET_DIR")
+        .map_or_else(|| root.join("target"), std::path::PathBuf::from)
+        .join("release/dfinfer");
     let scene = shared.join("motorcycle_640x368");
     let mem = std::process::Command::new(&dfinfer)
         .args([

@@ -1222,13 +1222,20 @@ pub fn fill_from_coarse(
     smooth: f32,
 ) {
     let ch = coarse.len() / cw;
-    // Which coarse pixels may be used, once per coarse pixel rather than per hole.
-    let mut trusted = vec![false; coarse.len()];
-    trusted
-        .par_chunks_mut(cw)
+    disp.par_chunks_mut(w)
+        .zip(occluded.par_chunks(w))
         .enumerate()
-        .for_each(|(cy, row)| {
-            for (cx, t) in row.iter_mut().enumerate() {
+        .for_each(|(y, (row, occ))| {
+            // (Positions are >= 0, so truncation is the floor, without a libm call.)
+            let fy = ((y as f32 - 0.5) / 2.0).clamp(0.0, (ch - 1) as f32);
+            let y0 = fy as usize;
+            let (y1, ty) = ((y0 + 1).min(ch - 1), fy - y0 as f32);
+            let cy = (y / 2).min(ch - 1);
+            for (x, d) in row.iter_mut().enumerate() {
+                if !d.is_nan() || occ[x] {
+                    continue;
+                }
+                let cx = (x / 2).min(cw - 1);
                 if coarse_conf[cy * cw + cx] <= 0.0 {
                     continue;
                 }
@@ -1241,20 +1248,7 @@ pub fn fill_from_coarse(
                         hi = hi.max(*v);
                     }
                 }
-                *t = hi - lo <= smooth;
-            }
-        });
-    disp.par_chunks_mut(w)
-        .zip(occluded.par_chunks(w))
-        .enumerate()
-        .for_each(|(y, (row, occ))| {
-            // (Positions are >= 0, so truncation is the floor, without a libm call.)
-            let fy = ((y as f32 - 0.5) / 2.0).clamp(0.0, (ch - 1) as f32);
-            let y0 = fy as usize;
-            let (y1, ty) = ((y0 + 1).min(ch - 1), fy - y0 as f32);
-            let cy = (y / 2).min(ch - 1);
-            for (x, d) in row.iter_mut().enumerate() {
-                if !d.is_nan() || occ[x] || !trusted[cy * cw + (x / 2).min(cw - 1)] {
+                if hi - lo > smooth {
                     continue;
                 }
                 let fx = ((x as f32 - 0.5) / 2.0).clamp(0.0, (cw - 1) as f32);
