@@ -114,26 +114,31 @@ pub fn auto_label(map: &GrayImage, cfg: &LabelConfig) -> Vec<NavBox> {
 pub fn auto_label_depth(depth: &[f32], size: FrameSize, cfg: &LabelConfig) -> Vec<NavBox> {
     let (w, h) = (size.width as usize, size.height as usize);
     assert_eq!(depth.len(), w * h, "one depth per pixel");
-    let z255 = cfg.near_m * cfg.obstacle_grey as f32 / 255.0;
-    let grey: Vec<u8> = depth
-        .iter()
-        .map(|&z| {
-            if z.is_nan() || z <= 0.0 {
-                // No estimate: treat as an obstacle, as the normalisation does.
-                255
-            } else {
-                // Round down so that z = near_m maps just below the obstacle level only
-                // when it is farther.
-                let g = (255.0 * z255 / z).min(255.0);
-                if z < cfg.near_m {
-                    g.ceil().max(cfg.obstacle_grey as f32) as u8
-                } else {
-                    g.floor().min(cfg.obstacle_grey as f32 - 1.0) as u8
-                }
-            }
-        })
-        .collect();
+    let mut grey = vec![0u8; w * h];
+    depth_grey(depth, cfg, &mut grey);
     label_grey(&grey, w, h, cfg)
+}
+
+/// [`auto_label_depth`]'s grey per pixel. Multiversioned so that `ceil` and `floor` are the
+/// SSE4.1 rounding instruction, not a libm call per pixel (baseline x86-64 has none).
+#[multiversion::multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn depth_grey(depth: &[f32], cfg: &LabelConfig, grey: &mut [u8]) {
+    let z255 = cfg.near_m * cfg.obstacle_grey as f32 / 255.0;
+    for (g, &z) in grey.iter_mut().zip(depth) {
+        *g = if z.is_nan() || z <= 0.0 {
+            // No estimate: treat as an obstacle, as the normalisation does.
+            255
+        } else {
+            // Round down so that z = near_m maps just below the obstacle level only when it
+            // is farther.
+            let g = (255.0 * z255 / z).min(255.0);
+            if z < cfg.near_m {
+                g.ceil().max(cfg.obstacle_grey as f32) as u8
+            } else {
+                g.floor().min(cfg.obstacle_grey as f32 - 1.0) as u8
+            }
+        };
+    }
 }
 
 #[derive(Debug, Clone, Copy)]

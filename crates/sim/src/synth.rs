@@ -301,7 +301,7 @@ pub fn scene(cfg: &SynthConfig, seed: u64, index: u64, attempt: u32) -> Result<S
 /// depth is measured along the rectified optical axis (`h = K·R·K⁻¹`, so `R = K⁻¹·h·K`).
 /// Disparity in the rectified pair is then `fx · |t| / depth`.
 pub fn rectified_depth(depth: &[f32], k: &Intrinsics, h: &[[f64; 3]; 3]) -> Vec<f32> {
-    use nalgebra::{Matrix3, Vector3};
+    use nalgebra::Matrix3;
     let hm = Matrix3::from_fn(|r, c| h[r][c]);
     let kk = Matrix3::new(k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0);
     let kinv = kk.try_inverse().expect("fx, fy > 0");
@@ -313,23 +313,39 @@ pub fn rectified_depth(depth: &[f32], k: &Intrinsics, h: &[[f64; 3]; 3]) -> Vec<
     let inv = hm.try_inverse().unwrap_or_else(Matrix3::identity);
     let (w, hh) = (k.size.width as usize, k.size.height as usize);
     let mut out = vec![f32::INFINITY; w * hh];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, o) in row.iter_mut().enumerate() {
-            let p = inv * Vector3::new(x as f64, y as f64, 1.0);
-            let (sx, sy) = (p.x / p.z, p.y / p.z);
-            let (ix, iy) = (
-                sx.round().clamp(0.0, (w - 1) as f64) as usize,
-                sy.round().clamp(0.0, (hh - 1) as f64) as usize,
-            );
-            let z = depth[iy * w + ix] as f64;
-            if !z.is_finite() {
-                continue;
-            }
-            let ray = kinv * Vector3::new(sx, sy, 1.0);
-            *o = (r * (ray * z)).z as f32;
-        }
-    });
+    out.par_chunks_mut(w)
+        .enumerate()
+        .for_each(|(y, row)| depth_row(depth, (w, hh), &inv, &kinv, &r, y, row));
     out
+}
+
+/// One row of [`rectified_depth`]. Multiversioned so that `round` is the SSE4.1 rounding
+/// sequence, not two libm calls per pixel (baseline x86-64 has no rounding instruction).
+#[multiversion::multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn depth_row(
+    depth: &[f32],
+    (w, hh): (usize, usize),
+    inv: &nalgebra::Matrix3<f64>,
+    kinv: &nalgebra::Matrix3<f64>,
+    r: &nalgebra::Matrix3<f64>,
+    y: usize,
+    row: &mut [f32],
+) {
+    use nalgebra::Vector3;
+    for (x, o) in row.iter_mut().enumerate() {
+        let p = inv * Vector3::new(x as f64, y as f64, 1.0);
+        let (sx, sy) = (p.x / p.z, p.y / p.z);
+        let (ix, iy) = (
+            sx.round().clamp(0.0, (w - 1) as f64) as usize,
+            sy.round().clamp(0.0, (hh - 1) as f64) as usize,
+        );
+        let z = depth[iy * w + ix] as f64;
+        if !z.is_finite() {
+            continue;
+        }
+        let ray = kinv * Vector3::new(sx, sy, 1.0);
+        *o = (r * (ray * z)).z as f32;
+    }
 }
 
 /// Resamples a per-pixel map into another view by a homography `h` (source pixel → output
