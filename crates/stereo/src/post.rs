@@ -693,6 +693,29 @@ fn fill_row(
     }
 }
 
+/// Batcher's 19-comparator network sorting 8 values (the compare-exchanges in order).
+const SORT8: [(usize, usize); 19] = [
+    (0, 1),
+    (2, 3),
+    (4, 5),
+    (6, 7),
+    (0, 2),
+    (1, 3),
+    (4, 6),
+    (5, 7),
+    (1, 2),
+    (5, 6),
+    (0, 4),
+    (1, 5),
+    (2, 6),
+    (3, 7),
+    (2, 4),
+    (3, 5),
+    (1, 2),
+    (3, 4),
+    (5, 6),
+];
+
 /// [`fill_lanes`] on 8 holes with AVX2 intrinsics (the compiler leaves the portable lanes
 /// scalar): `c` the eight candidate slices (8 values each), `occ` and `xs` the holes' flags
 /// and columns. Bit-identical: `min_ps(a, b)` is `a < b ? a : b` and `max_ps(b, a)` is
@@ -713,28 +736,7 @@ unsafe fn fill_lanes_avx2(c: [&[f32]; 8], occ: [bool; 8], xs: &[u32]) -> [f32; 8
         n = _mm256_sub_epi32(n, _mm256_castps_si256(found));
         *v = _mm256_blendv_ps(inf, a, found);
     }
-    const NET: [(usize, usize); 19] = [
-        (0, 1),
-        (2, 3),
-        (4, 5),
-        (6, 7),
-        (0, 2),
-        (1, 3),
-        (4, 6),
-        (5, 7),
-        (1, 2),
-        (5, 6),
-        (0, 4),
-        (1, 5),
-        (2, 6),
-        (3, 7),
-        (2, 4),
-        (3, 5),
-        (1, 2),
-        (3, 4),
-        (5, 6),
-    ];
-    for (i, j) in NET {
+    for (i, j) in SORT8 {
         let (a, b) = (v[i], v[j]);
         v[i] = _mm256_min_ps(a, b);
         v[j] = _mm256_max_ps(b, a);
@@ -791,7 +793,7 @@ fn cx<const L: usize>(a: &mut [f32; L], b: &mut [f32; L]) {
 
 /// [`fill`]'s choice for `L` holes at once (lane i of every input is one hole): `c` the eight
 /// candidates (NaN = none; 0 from the left, 1 from the right), `occ` whether the hole is
-/// occluded, `x` its column. Missing candidates sort last ([`sort8`]'s network on lanes).
+/// occluded, `x` its column. Missing candidates sort last ([`SORT8`] on lanes).
 #[inline(always)]
 fn fill_lanes<const L: usize>(c: [[f32; L]; 8], occ: [bool; L], x: [f32; L]) -> [f32; L] {
     let right = c[1];
@@ -805,26 +807,11 @@ fn fill_lanes<const L: usize>(c: [[f32; L]; 8], occ: [bool; L], x: [f32; L]) -> 
             }
         }
     }
-    let [v0, v1, v2, v3, v4, v5, v6, v7] = &mut v;
-    cx(v0, v1);
-    cx(v2, v3);
-    cx(v4, v5);
-    cx(v6, v7);
-    cx(v0, v2);
-    cx(v1, v3);
-    cx(v4, v6);
-    cx(v5, v7);
-    cx(v1, v2);
-    cx(v5, v6);
-    cx(v0, v4);
-    cx(v1, v5);
-    cx(v2, v6);
-    cx(v3, v7);
-    cx(v2, v4);
-    cx(v3, v5);
-    cx(v1, v2);
-    cx(v3, v4);
-    cx(v5, v6);
+    for (i, j) in SORT8 {
+        let (mut a, mut b) = (v[i], v[j]);
+        cx(&mut a, &mut b);
+        (v[i], v[j]) = (a, b);
+    }
     let mut out = [0f32; L];
     for k in 0..L {
         // Occluded: the second lowest (background, but not a single outlier); else the
@@ -1159,28 +1146,7 @@ mod tests {
     /// Sorts 8 values (no NaN) with Batcher's 19-comparator network, branch-free.
     #[inline(always)]
     fn sort8(mut v: [f32; 8]) -> [f32; 8] {
-        const NET: [(usize, usize); 19] = [
-            (0, 1),
-            (2, 3),
-            (4, 5),
-            (6, 7),
-            (0, 2),
-            (1, 3),
-            (4, 6),
-            (5, 7),
-            (1, 2),
-            (5, 6),
-            (0, 4),
-            (1, 5),
-            (2, 6),
-            (3, 7),
-            (2, 4),
-            (3, 5),
-            (1, 2),
-            (3, 4),
-            (5, 6),
-        ];
-        for (i, j) in NET {
+        for (i, j) in SORT8 {
             let (a, b) = (v[i], v[j]);
             v[i] = if a < b { a } else { b };
             v[j] = if a < b { b } else { a };
