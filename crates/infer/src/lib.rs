@@ -5,6 +5,7 @@
 
 pub mod clock;
 pub mod deptheval;
+mod direct;
 pub mod feeds;
 pub mod flight;
 pub mod fly;

@@ -1,10 +1,12 @@
 //! The lean forward pass (no Burn): an exported network (deepfly-core's model contract:
 //! `NAME.safetensors` + `NAME.json`) with every tensor checked against the architecture the
-//! sidecar names, batch norm folded into the convolutions at load, convolutions as im2col +
-//! GEMM (ndarray's `general_mat_mul` on matrixmultiply, multi-threaded), with the bias, the
-//! residual sum (§4.1's shortcut) and ReLU fused around the GEMM, and buffers reused across
-//! calls.
+//! sidecar names, batch norm folded into the convolutions at load, convolutions on the
+//! AVX-512 direct kernels of [`crate::direct`] (weights packed once at load, no im2col) or,
+//! on CPUs without AVX-512 and for shapes those do not take, as im2col + GEMM (ndarray's
+//! `general_mat_mul` on matrixmultiply), multi-threaded over bands of rows, with the bias,
+//! the residual sum (§4.1's shortcut) and ReLU fused in, and buffers reused across calls.
 
+use crate::direct::{self, Band, Direct};
 use deepfly_core::model::{Arch, BN_EPSILON, ModelSpec, Sidecar, SidecarError, read_sidecar};
 use ndarray::linalg::general_mat_mul;
 use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
@@ -78,9 +80,55 @@ struct Conv {
     pad: usize,
     w: Vec<f32>,
     b: Vec<f32>,
+    /// The direct kernel's form of the weights, where this CPU and shape allow
+    /// ([`crate::direct`]); else im2col + GEMM.
+    direct: Option<Direct>,
 }
 
 impl Conv {
+    fn new(
+        (c_in, c_out): (usize, usize),
+        (k, stride, pad): (usize, usize, usize),
+        w: Vec<f32>,
+        b: Vec<f32>,
+    ) -> Self {
+        let direct = (direct::available() && direct::Shape::supported(c_in, k, stride, pad))
+            .then(|| Direct::new(direct::Shape { c_in, k, stride }, &w, c_out));
+        Self {
+            c_in,
+            c_out,
+            k,
+            stride,
+            pad,
+            w,
+            b,
+            direct,
+        }
+    }
+
+    /// The same convolution on im2col + GEMM only (the portable path, for tests).
+    #[cfg(test)]
+    fn gemm_only(mut self) -> Self {
+        self.direct = None;
+        self
+    }
+
+    /// The input `x` (`[c_in, h, w]`) as the direct kernel reads it: itself, or its phases
+    /// for a strided kernel (built in `buf`), with the plane stride.
+    fn direct_input<'a>(
+        d: &Direct,
+        x: &'a [f32],
+        (h, w): (usize, usize),
+        buf: &'a mut Vec<f32>,
+    ) -> (&'a [f32], usize) {
+        if d.shape.stride == 1 {
+            (x, h * w)
+        } else {
+            direct::phases(x, d.shape.c_in, (h, w), d.shape.k > 1, buf);
+            (&buf[..], h.div_ceil(2) * w.div_ceil(2))
+        }
+    }
+
     fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
         (
             (h + 2 * self.pad - self.k) / self.stride + 1,
@@ -110,6 +158,23 @@ impl Conv {
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         // Every value is written below: no need to clear what the last call left.
         out.resize(self.c_out * n, 0.0);
+        if let Some(d) = &self.direct {
+            let out_ptr = SendPtr(out.as_mut_ptr());
+            PHASES.with_borrow_mut(|buf| {
+                let (input, in_plane) = Self::direct_input(d, x, (h, w), buf);
+                row_bands(oh, 65_536 / (kk * ow).max(1))
+                    .par_iter()
+                    .for_each(|&rows| {
+                        let band = Band::new((input, in_plane, 0), (oh, ow), rows, &self.b)
+                            .residual(residual.map(|r| (r, n, rows.0 * ow)))
+                            .relu(relu);
+                        // SAFETY: bands are disjoint ranges of output rows; `out` holds
+                        // c_out · n values and outlives the loop.
+                        unsafe { direct::run(d, &band, out_ptr.get().add(rows.0 * ow), n) };
+                    });
+            });
+            return (oh, ow);
+        }
         // ~64 K column values (256 KB) per band keeps a band's columns and outputs in L2
         // while packing the weights (once per band) stays cheap.
         let bands = row_bands(oh, 65_536 / (kk * ow).max(1));
@@ -208,28 +273,44 @@ impl Conv {
         let span = |o: usize, n: usize| ((o * S).saturating_sub(P), (o * S + K - P).min(n));
         let out_ptr = SendPtr(out.as_mut_ptr());
         let a = ArrayView2::from_shape((self.c_out, kk), &self.w).expect("weights sized at load");
+        let mut phases = PHASES.take();
+        let input = self
+            .direct
+            .as_ref()
+            .map(|d| Self::direct_input(d, x, (h, w), &mut phases));
         bands.par_iter().for_each(|&(q0, q1)| {
             let (y0, y1) = (span(q0, oh).0, span(q1 - 1, oh).1);
             let len = (y1 - y0) * ow;
             STEM.with_borrow_mut(|conv| {
-                // Every value is written by the GEMM (β = 0).
+                // Every value is written by the kernel.
                 conv.resize(self.c_out * len, 0.0);
-                let mut c = ArrayViewMut2::from_shape((self.c_out, len), &mut conv[..])
-                    .expect("sized above");
-                COLS.with_borrow_mut(|cols| {
-                    self.columns(x, (h, w), (y0, y1), ow, cols);
-                    let b = ArrayView2::from_shape((kk, len), &cols[..kk * len])
-                        .expect("columns sized");
-                    general_mat_mul(1.0, &a, &b, 0.0, &mut c);
-                });
-                // Bias and ReLU, then the pool: rows first (the max of up to three rows), then
-                // columns. Padding never wins: every window holds a real value, and after
-                // the ReLU every value is >= 0.
+                if let (Some(d), Some((input, in_plane))) = (&self.direct, input) {
+                    let band = Band::new((input, in_plane, 0), (oh, ow), (y0, y1), &self.b);
+                    let band = band.relu(true);
+                    // SAFETY: `conv` holds c_out planes of `len` values, this thread's own.
+                    unsafe { direct::run(d, &band, conv.as_mut_ptr(), len) };
+                } else {
+                    let mut c = ArrayViewMut2::from_shape((self.c_out, len), &mut conv[..])
+                        .expect("sized above");
+                    COLS.with_borrow_mut(|cols| {
+                        self.columns(x, (h, w), (y0, y1), ow, cols);
+                        let b = ArrayView2::from_shape((kk, len), &cols[..kk * len])
+                            .expect("columns sized");
+                        general_mat_mul(1.0, &a, &b, 0.0, &mut c);
+                    });
+                    for co in 0..self.c_out {
+                        let bias = self.b[co];
+                        conv[co * len..(co + 1) * len]
+                            .iter_mut()
+                            .for_each(|v| *v = max(*v + bias, 0.0));
+                    }
+                }
+                // The pool: rows first (the max of up to three rows), then columns. Padding
+                // never wins: every window holds a real value, and after the ReLU every
+                // value is >= 0.
                 let mut vmax = vec![0f32; ow];
                 for co in 0..self.c_out {
-                    let plane = &mut conv[co * len..(co + 1) * len];
-                    let bias = self.b[co];
-                    plane.iter_mut().for_each(|v| *v = max(*v + bias, 0.0));
+                    let plane = &conv[co * len..(co + 1) * len];
                     for q in q0..q1 {
                         let (r0, r1) = span(q, oh);
                         vmax.copy_from_slice(&plane[(r0 - y0) * ow..(r0 - y0 + 1) * ow]);
@@ -262,6 +343,7 @@ impl Conv {
                 }
             });
         });
+        PHASES.set(phases);
         (ph, pw)
     }
 }
@@ -280,6 +362,8 @@ fn row_bands(oh: usize, rows: usize) -> Vec<(usize, usize)> {
 thread_local! {
     /// Each thread's convolution rows of the stem's band ([`Conv::forward_relu_max_pool`]).
     static STEM: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The phases of a strided layer's input ([`direct::phases`]), on the calling thread.
+    static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     /// Each thread's column buffer, kept across calls.
     static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
@@ -535,6 +619,12 @@ impl Block {
     /// and below the band, recomputed by both neighbours.
     /// `x` `[c_in, h, w]` → `out` `[c_out, h', w']`; returns `(h', w')`.
     fn forward(&self, x: &[f32], (h, w): (usize, usize), out: &mut Vec<f32>) -> (usize, usize) {
+        if let (Some(r), Some(c), Some(e)) =
+            (&self.reduce.direct, &self.conv.direct, &self.expand.direct)
+            && (self.projection.is_none() || self.projection.as_ref().unwrap().direct.is_some())
+        {
+            return self.forward_direct([r, c, e], x, (h, w), out);
+        }
         let (oh, ow) = self.reduce.out_size(h, w);
         let n = oh * ow;
         let (wid, c_out) = (self.reduce.c_out, self.expand.c_out);
@@ -612,6 +702,61 @@ impl Block {
                 });
             });
         });
+        (oh, ow)
+    }
+}
+
+impl Block {
+    /// [`Block::forward`] on the direct kernels: the same bands and halo, each convolution
+    /// with its bias, shortcut and ReLU in the kernel's epilogue. A strided block reads the
+    /// even-even phase of its input, built once.
+    fn forward_direct(
+        &self,
+        [reduce, conv, expand]: [&Direct; 3],
+        x: &[f32],
+        (h, w): (usize, usize),
+        out: &mut Vec<f32>,
+    ) -> (usize, usize) {
+        let (oh, ow) = self.reduce.out_size(h, w);
+        let n = oh * ow;
+        let (wid, c_out) = (self.reduce.c_out, self.expand.c_out);
+        out.resize(c_out * n, 0.0);
+        let bands = row_bands(oh, 196_608 / (9 * wid * ow).max(1));
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        let mut phases = PHASES.take();
+        let (input, in_plane) = Conv::direct_input(reduce, x, (h, w), &mut phases);
+        let size = (oh, ow);
+        bands.par_iter().for_each(|&(y0, y1)| {
+            let (r0, r1) = (y0.saturating_sub(1), (y1 + 1).min(oh));
+            let (len, rlen) = ((y1 - y0) * ow, (r1 - r0) * ow);
+            BLOCK.with_borrow_mut(|sc| {
+                // SAFETY (every `direct::run` below): the destinations are this thread's
+                // buffers, sized here, or the band's rows of `out` (bands are disjoint; `out`
+                // holds c_out · n values and outlives the loop).
+                sc.reduced.resize(wid * rlen, 0.0);
+                let band = Band::new((input, in_plane, 0), size, (r0, r1), &self.reduce.b);
+                let band = band.relu(true);
+                unsafe { direct::run(reduce, &band, sc.reduced.as_mut_ptr(), rlen) };
+                sc.middle.resize(wid * len, 0.0);
+                let band = Band::new((&sc.reduced, rlen, r0), size, (y0, y1), &self.conv.b);
+                let band = band.relu(true);
+                unsafe { direct::run(conv, &band, sc.middle.as_mut_ptr(), len) };
+                let residual = match &self.projection {
+                    Some(p) => {
+                        sc.shortcut.resize(c_out * len, 0.0);
+                        let d = p.direct.as_ref().expect("checked by forward");
+                        let band = Band::new((input, in_plane, 0), size, (y0, y1), &p.b);
+                        unsafe { direct::run(d, &band, sc.shortcut.as_mut_ptr(), len) };
+                        (&sc.shortcut[..], len, 0)
+                    }
+                    None => (x, n, y0 * ow),
+                };
+                let band = Band::new((&sc.middle, len, y0), size, (y0, y1), &self.expand.b);
+                let band = band.residual(Some(residual)).relu(true);
+                unsafe { direct::run(expand, &band, out_ptr.get().add(y0 * ow), n) };
+            });
+        });
+        PHASES.set(phases);
         (oh, ow)
     }
 }
@@ -724,15 +869,7 @@ impl<'a> Tensors<'a> {
             w[co * per..(co + 1) * per].iter_mut().for_each(|v| *v *= s);
             b[co] = beta[co] - mean[co] * s;
         }
-        Ok(Conv {
-            c_in,
-            c_out,
-            k,
-            stride,
-            pad: k / 2,
-            w,
-            b,
-        })
+        Ok(Conv::new((c_in, c_out), (k, stride, k / 2), w, b))
     }
 
     fn linear(&mut self, name: &str, inputs: usize, outputs: usize) -> Result<Linear, NetError> {
@@ -845,15 +982,12 @@ impl Network {
                 for (&n, &ch) in VGG_GROUPS.iter().zip(&VGG_CHANNELS) {
                     let mut g = Vec::new();
                     for _ in 0..n {
-                        g.push(Conv {
-                            c_in: c,
-                            c_out: ch,
-                            k: 3,
-                            stride: 1,
-                            pad: 1,
-                            w: t.take(&format!("convs.{i}.weight"), &[ch, c, 3, 3])?,
-                            b: t.take(&format!("convs.{i}.bias"), &[ch])?,
-                        });
+                        g.push(Conv::new(
+                            (c, ch),
+                            (3, 1, 1),
+                            t.take(&format!("convs.{i}.weight"), &[ch, c, 3, 3])?,
+                            t.take(&format!("convs.{i}.bias"), &[ch])?,
+                        ));
                         c = ch;
                         i += 1;
                     }
@@ -887,6 +1021,15 @@ impl Network {
             layers,
             scratch: Scratch::default(),
         })
+    }
+
+    /// How this CPU runs the convolutions, for reports.
+    pub fn convolutions() -> &'static str {
+        if direct::available() {
+            "direct AVX-512 convolutions"
+        } else {
+            "im2col + GEMM"
+        }
     }
 
     /// Input values the network takes: `width · height` (one grey channel).
@@ -963,38 +1106,28 @@ mod tests {
     /// bias 0.5: the centre sums all nine (45), a corner its four neighbours (1+2+4+5 = 12).
     #[test]
     fn convolution_by_hand() {
-        let conv = Conv {
-            c_in: 1,
-            c_out: 1,
-            k: 3,
-            stride: 1,
-            pad: 1,
-            w: vec![1.0; 9],
-            b: vec![0.5],
-        };
-        let x: Vec<f32> = (1..=9).map(|v| v as f32).collect();
-        let mut out = vec![];
-        let s = conv.forward(&x, (3, 3), &mut out, None, false);
-        assert_eq!(s, (3, 3));
-        assert_eq!(out, [12.5, 21.5, 16.5, 27.5, 45.5, 33.5, 24.5, 39.5, 28.5]);
-        // Stride 2: the four corners' windows.
-        let conv2 = Conv {
-            stride: 2,
-            ..conv.clone()
-        };
-        let s = conv2.forward(&x, (3, 3), &mut out, None, false);
-        assert_eq!(s, (2, 2));
-        assert_eq!(out, [12.5, 16.5, 24.5, 28.5]);
-        // Residual and ReLU: −100 + residual 60 → clamped at 0 where negative.
-        let neg = Conv {
-            w: vec![-1.0; 9],
-            b: vec![0.0],
-            ..conv
-        };
-        let res = vec![30.0; 9];
-        neg.forward(&x, (3, 3), &mut out, Some(&res), true);
-        assert_eq!(out[0], 18.0);
-        assert_eq!(out[4], 0.0);
+        // Both paths: the direct kernel (where the CPU has it) and im2col + GEMM.
+        for gemm in [false, true] {
+            let make = |stride: usize, w: f32, b: f32| {
+                let c = Conv::new((1, 1), (3, stride, 1), vec![w; 9], vec![b]);
+                if gemm { c.gemm_only() } else { c }
+            };
+            let x: Vec<f32> = (1..=9).map(|v| v as f32).collect();
+            let mut out = vec![];
+            let s = make(1, 1.0, 0.5).forward(&x, (3, 3), &mut out, None, false);
+            assert_eq!(s, (3, 3));
+            assert_eq!(out, [12.5, 21.5, 16.5, 27.5, 45.5, 33.5, 24.5, 39.5, 28.5]);
+            // Stride 2: the four corners' windows.
+            let s = make(2, 1.0, 0.5).forward(&x, (3, 3), &mut out, None, false);
+            assert_eq!(s, (2, 2));
+            assert_eq!(out, [12.5, 16.5, 24.5, 28.5]);
+            // Residual and ReLU: −(1+2+4+5) + 30 = 18 at the corner, −45 + 30 → 0 at the
+            // centre.
+            let res = vec![30.0; 9];
+            make(1, -1.0, 0.0).forward(&x, (3, 3), &mut out, Some(&res), true);
+            assert_eq!(out[0], 18.0);
+            assert_eq!(out[4], 0.0);
+        }
     }
 
     /// The fused stem (convolution, ReLU, 3x3/2 max pool in bands) equals the three steps
@@ -1006,17 +1139,23 @@ mod tests {
             seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
             (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
         };
-        let conv = Conv {
-            c_in: 2,
-            c_out: 5,
-            k: 7,
-            stride: 2,
-            pad: 3,
-            w: (0..5 * 2 * 49).map(|_| rnd()).collect(),
-            b: (0..5).map(|_| rnd()).collect(),
-        };
-        // Convolution outputs 23x31 (odd width) and 23x32 (even).
-        for ((h, w), (ph, pw)) in [((45, 61), (12, 16)), ((45, 63), (12, 16))] {
+        let conv = Conv::new(
+            (2, 5),
+            (7, 2, 3),
+            (0..5 * 2 * 49).map(|_| rnd()).collect(),
+            (0..5).map(|_| rnd()).collect(),
+        );
+        // Convolution outputs 23x31 (odd width) and 23x32 (even); direct kernel and GEMM.
+        for ((h, w), (ph, pw), gemm) in [
+            ((45, 61), (12, 16), false),
+            ((45, 63), (12, 16), false),
+            ((45, 61), (12, 16), true),
+        ] {
+            let conv = if gemm {
+                conv.clone().gemm_only()
+            } else {
+                conv.clone()
+            };
             let x: Vec<f32> = (0..2 * h * w).map(|_| rnd()).collect();
             let (mut full, mut pooled, mut fused) = (vec![], vec![], vec![]);
             let s = conv.forward(&x, (h, w), &mut full, None, true);
@@ -1031,8 +1170,11 @@ mod tests {
         }
     }
 
-    /// im2col + GEMM equals the convolution's definition (six nested loops) for strided,
-    /// padded kernels, on odd sizes.
+    /// Both paths — the direct kernel (blocks of 8 output channels, tiles of 48 pixels
+    /// across row ends: 11 channels and 13x17 maps leave partial ones) and im2col + GEMM —
+    /// equal the convolution's definition (six nested loops) for strided, padded kernels, on
+    /// odd sizes; shapes the direct kernel does not take (padding other than "same") fall
+    /// back to GEMM.
     #[test]
     fn convolution_equals_its_definition() {
         let mut seed = 11u32;
@@ -1040,17 +1182,29 @@ mod tests {
             seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
             (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
         };
-        for (k, s, p) in [(3, 2, 1), (7, 2, 3), (3, 1, 1), (1, 2, 0)] {
-            let (c_in, c_out, h, w) = (3, 4, 13, 17);
-            let conv = Conv {
-                c_in,
-                c_out,
-                k,
-                stride: s,
-                pad: p,
-                w: (0..c_out * c_in * k * k).map(|_| rnd()).collect(),
-                b: (0..c_out).map(|_| rnd()).collect(),
-            };
+        let shapes = [
+            (3, 2, 1),
+            (7, 2, 3),
+            (3, 1, 1),
+            (1, 2, 0),
+            (1, 1, 0),
+            (5, 1, 2),
+            (3, 1, 0),
+        ];
+        for ((k, s, p), gemm) in shapes.into_iter().flat_map(|t| [(t, false), (t, true)]) {
+            let (c_in, c_out, h, w) = (3, 11, 13, 17);
+            let conv = Conv::new(
+                (c_in, c_out),
+                (k, s, p),
+                (0..c_out * c_in * k * k).map(|_| rnd()).collect(),
+                (0..c_out).map(|_| rnd()).collect(),
+            );
+            assert_eq!(
+                conv.direct.is_some(),
+                direct::available() && 2 * p + 1 == k,
+                "k{k} s{s} p{p}"
+            );
+            let conv = if gemm { conv.gemm_only() } else { conv };
             let x: Vec<f32> = (0..c_in * h * w).map(|_| rnd()).collect();
             let mut out = vec![];
             let (oh, ow) = conv.forward(&x, (h, w), &mut out, None, false);
@@ -1095,21 +1249,23 @@ mod tests {
             seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
             (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
         };
-        let mut conv = |c_in: usize, c_out: usize, k: usize, stride: usize| Conv {
-            c_in,
-            c_out,
-            k,
-            stride,
-            pad: k / 2,
-            w: (0..c_out * c_in * k * k).map(|_| rnd()).collect(),
-            b: (0..c_out).map(|_| rnd() * 0.2).collect(),
+        let mut conv = |c_in: usize, c_out: usize, k: usize, stride: usize| {
+            Conv::new(
+                (c_in, c_out),
+                (k, stride, k / 2),
+                (0..c_out * c_in * k * k).map(|_| rnd()).collect(),
+                (0..c_out).map(|_| rnd() * 0.2).collect(),
+            )
         };
-        for (c, wid, out, stride) in [(8, 4, 8, 1), (6, 4, 10, 2)] {
+        let cases = [(8, 4, 8, 1), (6, 4, 10, 2), (8, 4, 8, 1), (6, 4, 10, 2)];
+        for (i, (c, wid, out, stride)) in cases.into_iter().enumerate() {
+            // The direct kernels, then GEMM.
+            let path = |c: Conv| if i >= 2 { c.gemm_only() } else { c };
             let blk = Block {
-                reduce: conv(c, wid, 1, stride),
-                conv: conv(wid, wid, 3, 1),
-                expand: conv(wid, out, 1, 1),
-                projection: (stride != 1 || c != out).then(|| conv(c, out, 1, stride)),
+                reduce: path(conv(c, wid, 1, stride)),
+                conv: path(conv(wid, wid, 3, 1)),
+                expand: path(conv(wid, out, 1, 1)),
+                projection: (stride != 1 || c != out).then(|| path(conv(c, out, 1, stride))),
             };
             let (h, w) = (37, 23);
             let x: Vec<f32> = (0..c * h * w)

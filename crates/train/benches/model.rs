@@ -212,6 +212,7 @@ fn main() {
         })),
         "lean": {
             "forward_batch1_ms": lf,
+            "convolutions": deepfly_infer::net::Network::convolutions(),
             "max_relative_difference_to_burn": parity,
             "max_relative_difference_to_pytorch": torch_parity,
         },
@@ -233,6 +234,7 @@ fn main() {
     .unwrap();
     let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.1}"));
     let r = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.2}x"));
+    let conv = deepfly_infer::net::Network::convolutions();
     let md = format!(
         "# ResNet-51 at 640x368 ({params} trainable parameters)\n\n\
          Medians of {n_f} forward passes and {n_s} training steps per side, {rounds} interleaved \
@@ -241,7 +243,7 @@ fn main() {
          | forward, batch 1 (ms) | {} | {} | {} |\n\
          | training step, batch 6 (ms) | {} | {} | {} |\n\
          | training images/s | {} | {} | |\n\n\
-         dfinfer's lean runtime (no Burn; batch norm folded, im2col + GEMM), same weights: \
+         dfinfer's lean runtime (no Burn; batch norm folded, {conv}), same weights: \
          forward, batch 1 {} ms, {} of PyTorch's (largest difference to Burn's outputs, relative to 1 + |Burn's|, {parity:.1e}; \
          to PyTorch's on the same exported weights, {tp}).\n\n\
          Targets: training step within 1.5x of PyTorch; lean forward at most 0.3x PyTorch's.\n",
