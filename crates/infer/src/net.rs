@@ -260,7 +260,7 @@ impl Conv {
         let (oh, ow) = self.out_size(h, w);
         let (ph, pw) = ((oh + 2 * P - K) / S + 1, (ow + 2 * P - K) / S + 1);
         let kk = self.c_in * self.k * self.k;
-        out.clear();
+        // Every value is written below.
         out.resize(self.c_out * ph * pw, 0.0);
         // Four pooled rows (nine convolution rows) per band: ~0.7 MB of activations at
         // 640x368 with 64 channels, within a 2 MB L2.
@@ -329,11 +329,19 @@ impl Conv {
                         // Columns 2px − 1, 2px, 2px + 1; the first window is clipped at
                         // the left, the last possibly at the right.
                         dst[0] = max(vmax[0], vmax.get(1).copied().unwrap_or(0.0));
-                        // Windows 1 .. ow/2 lie wholly inside (2px + 1 <= ow − 1).
+                        // Windows 1 .. ow/2 lie wholly inside (2px + 1 <= ow − 1): the
+                        // pair (2px, 2px + 1) and the odd one before, as pairs so that the
+                        // loop vectorises.
                         let inner = (ow / 2).min(pw);
-                        for (px, d) in dst.iter_mut().enumerate().take(inner).skip(1) {
-                            let x = 2 * px;
-                            *d = max(max(vmax[x - 1], vmax[x]), vmax[x + 1]);
+                        if inner > 1 {
+                            let pairs = vmax.chunks_exact(2);
+                            for ((d, cur), prev) in dst[1..inner]
+                                .iter_mut()
+                                .zip(pairs.clone().skip(1))
+                                .zip(pairs)
+                            {
+                                *d = max(max(cur[0], cur[1]), prev[1]);
+                            }
                         }
                         for (px, d) in dst.iter_mut().enumerate().skip(inner.max(1)) {
                             let (a, b) = span(px, ow);
