@@ -63,7 +63,7 @@ pub fn overlay_boxes(map: &GrayImage, boxes: &[NavBox], scale: f32) -> RgbImage 
         ((map.width() as f32) * scale).round() as u32,
         ((map.height() as f32) * scale).round() as u32,
     );
-    let small = imageops::resize(map, w.max(1), h.max(1), imageops::FilterType::Triangle);
+    let small = crate::model::resize_triangle(map, w.max(1), h.max(1));
     let mut rgb = RgbImage::from_fn(small.width(), small.height(), |x, y| {
         let g = small.get_pixel(x, y).0[0];
         Rgb([g, g, g])
