@@ -160,8 +160,11 @@ impl Conv {
         out.resize(self.c_out * n, 0.0);
         if let Some(d) = &self.direct {
             let out_ptr = SendPtr(out.as_mut_ptr());
-            PHASES.with_borrow_mut(|buf| {
-                let (input, in_plane) = Self::direct_input(d, x, (h, w), buf);
+            // Taken, not borrowed: a thread that waits in the loop below may run another
+            // network's forward meanwhile.
+            let mut buf = PHASES.take();
+            {
+                let (input, in_plane) = Self::direct_input(d, x, (h, w), &mut buf);
                 row_bands(oh, 65_536 / (kk * ow).max(1))
                     .par_iter()
                     .for_each(|&rows| {
@@ -172,7 +175,8 @@ impl Conv {
                         // c_out · n values and outlives the loop.
                         unsafe { direct::run(d, &band, out_ptr.get().add(rows.0 * ow), n) };
                     });
-            });
+            }
+            PHASES.set(buf);
             return (oh, ow);
         }
         // ~64 K column values (256 KB) per band keeps a band's columns and outputs in L2
@@ -370,7 +374,8 @@ fn row_bands(oh: usize, rows: usize) -> Vec<(usize, usize)> {
 thread_local! {
     /// Each thread's convolution rows of the stem's band ([`Conv::forward_relu_max_pool`]).
     static STEM: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-    /// The phases of a strided layer's input ([`direct::phases`]), on the calling thread.
+    /// The phases of a strided layer's input ([`direct::phases`]), on the calling thread;
+    /// taken while in use (see [`Conv::forward`]).
     static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     /// Each thread's column buffer, kept across calls.
     static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
