@@ -134,7 +134,13 @@ fn band_start(centre: f32, top: i32) -> i32 {
 
 /// Band costs of one row: `out[x * K + k] = popcount(left[x] ^ right[x − o(x) − k])`,
 /// `max_cost` where that falls outside the image.
-#[multiversion(targets("x86_64+avx2+popcnt", "x86_64+sse4.2+popcnt", "aarch64+neon"))]
+// With AVX-512's vector popcount (VPOPCNTQ), eight costs an instruction.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512vpopcntdq+popcnt",
+    "x86_64+avx2+popcnt",
+    "x86_64+sse4.2+popcnt",
+    "aarch64+neon"
+))]
 fn cost_row(left: &[u64], right: &[u64], off: &[u16], max_cost: u8, out: &mut [u8]) {
     for (x, (cell, &o)) in out.chunks_exact_mut(K).zip(off).enumerate() {
         let l = left[x];

@@ -102,7 +102,13 @@ fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [
 
 /// One row of the cost volume: `out[x * d_count + d] = popcount(left[x] ^ right[x - d])`,
 /// `MAX_COST` where `x - d` falls outside the image.
-#[multiversion(targets("x86_64+avx2+popcnt", "x86_64+sse4.2+popcnt", "aarch64+neon"))]
+// With AVX-512's vector popcount (VPOPCNTQ), eight costs an instruction.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512vpopcntdq+popcnt",
+    "x86_64+avx2+popcnt",
+    "x86_64+sse4.2+popcnt",
+    "aarch64+neon"
+))]
 pub fn cost_row(left: &[u64], right: &[u64], d_count: usize, out: &mut [u8]) {
     match d_count {
         16 => cost_row_impl::<16>(left, right, d_count, out),
