@@ -42,6 +42,7 @@ pub enum DisparityError {
 }
 
 /// Whether a disparity value is an estimate.
+#[inline(always)]
 pub fn is_valid(d: f32) -> bool {
     d.is_finite() && d >= 0.0
 }
@@ -294,7 +295,7 @@ pub fn normalisation_scale(map: &DisparityMap, cfg: &NormaliseConfig) -> Option<
 /// `v.round() as u8` for `v` in [0, 255] (half away from zero) without a call to libm's
 /// `roundf` per pixel (baseline x86-64 has no rounding instruction): exact, because the
 /// truncation and the fraction of a value under 2²³ are exact in f32.
-#[inline]
+#[inline(always)]
 fn round_grey(v: f32) -> u8 {
     let t = v as u32;
     (t + (v - t as f32 >= 0.5) as u32) as u8
@@ -303,22 +304,24 @@ fn round_grey(v: f32) -> u8 {
 /// The 0–255 greyscale map of a disparity map (see the module documentation).
 pub fn normalise(map: &DisparityMap, cfg: &NormaliseConfig) -> GrayImage {
     let scale = normalisation_scale(map, cfg).unwrap_or(0.0);
-    let pixels = map
-        .data
-        .iter()
-        .map(|&d| {
-            if !is_valid(d) {
-                cfg.invalid_grey
-            } else if scale <= 0.0 {
-                // Every estimate is zero disparity: all infinitely far.
-                0
-            } else {
-                round_grey((255.0 * d / scale).min(255.0))
-            }
-        })
-        .collect();
+    let mut pixels = vec![0u8; map.data.len()];
+    greys(&map.data, scale, cfg.invalid_grey, &mut pixels);
     GrayImage::from_raw(map.size.width, map.size.height, pixels)
         .expect("DisparityMap::new checked the length")
+}
+
+/// The grey of every disparity: `invalid` for no estimate, 0 for all-zero maps (`scale` 0:
+/// every estimate infinitely far), else `255·d / scale` rounded, at most 255. Branch-free per
+/// pixel (the grey is computed for every value and then chosen), so that it vectorises: the
+/// same operations per value as the scalar loop, so the same bytes.
+#[multiversion::multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn greys(data: &[f32], scale: f32, invalid: u8, out: &mut [u8]) {
+    let zero = scale <= 0.0;
+    for (o, &d) in out.iter_mut().zip(data) {
+        let g = round_grey((255.0 * d / scale).min(255.0));
+        let g = if zero { 0 } else { g };
+        *o = if is_valid(d) { g } else { invalid };
+    }
 }
 
 #[cfg(test)]
