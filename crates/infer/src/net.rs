@@ -638,12 +638,7 @@ impl Block {
         {
             return self.forward_direct([r, c, e], x, (h, w), out);
         }
-        let (oh, ow) = self.reduce.out_size(h, w);
-        let n = oh * ow;
-        let (wid, c_out) = (self.reduce.c_out, self.expand.c_out);
-        out.resize(c_out * n, 0.0);
-        // ~192 K values of 3x3 columns per band (0.75 MB, with the rest within a 2 MB L2).
-        let bands = row_bands(oh, 196_608 / (9 * wid * ow).max(1));
+        let ((oh, ow), n, (wid, c_out), bands) = self.plan((h, w), out);
         let out_ptr = SendPtr(out.as_mut_ptr());
         bands.par_iter().for_each(|&(y0, y1)| {
             let (r0, r1) = (y0.saturating_sub(1), (y1 + 1).min(oh));
@@ -719,7 +714,23 @@ impl Block {
     }
 }
 
+/// A bottleneck's forward over one input size: output size and pixels, bottleneck and output
+/// channels, bands of output rows.
+type Plan = ((usize, usize), usize, (usize, usize), Vec<(usize, usize)>);
+
 impl Block {
+    /// The [`Plan`] for a `h`x`w` input, with `out` sized for the output (every value of
+    /// which the forward writes).
+    fn plan(&self, (h, w): (usize, usize), out: &mut Vec<f32>) -> Plan {
+        let (oh, ow) = self.reduce.out_size(h, w);
+        let (wid, c_out) = (self.reduce.c_out, self.expand.c_out);
+        out.resize(c_out * oh * ow, 0.0);
+        // ~192 K values of 3x3 columns per band (0.75 MB, with the rest within a 2 MB L2) on
+        // the GEMM path; the direct path measured the same over 2–8 bands per thread.
+        let bands = row_bands(oh, 196_608 / (9 * wid * ow).max(1));
+        ((oh, ow), oh * ow, (wid, c_out), bands)
+    }
+
     /// [`Block::forward`] on the direct kernels: the same bands and halo, each convolution
     /// with its bias, shortcut and ReLU in the kernel's epilogue. A strided block reads the
     /// even-even phase of its input, built once.
@@ -730,11 +741,7 @@ impl Block {
         (h, w): (usize, usize),
         out: &mut Vec<f32>,
     ) -> (usize, usize) {
-        let (oh, ow) = self.reduce.out_size(h, w);
-        let n = oh * ow;
-        let (wid, c_out) = (self.reduce.c_out, self.expand.c_out);
-        out.resize(c_out * n, 0.0);
-        let bands = row_bands(oh, 196_608 / (9 * wid * ow).max(1));
+        let ((oh, ow), n, (wid, c_out), bands) = self.plan((h, w), out);
         let out_ptr = SendPtr(out.as_mut_ptr());
         let mut phases = PHASES.take();
         let (input, in_plane) = Conv::direct_input(reduce, x, (h, w), &mut phases);
