@@ -408,6 +408,50 @@ mod tests {
         );
     }
 
+    /// `normalise` (its vectorised grey pass) equals the per-pixel definition — invalid grey
+    /// for no estimate, else `round(min(255·d / scale, 255))` with the scale from the plain
+    /// percentile and `f32::round` — on a map long enough for the vector loop, holes of every
+    /// kind mixed in; and an all-zero map is black.
+    #[test]
+    fn normalise_equals_its_definition() {
+        let mut seed = 3u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as u32
+        };
+        let data: Vec<f32> = (0..1000)
+            .map(|_| match next() % 10 {
+                0 => f32::NAN,
+                1 => f32::INFINITY,
+                2 => -2.5,
+                3 => -0.0,
+                _ => (next() % 70_000) as f32 / 1000.0,
+            })
+            .collect();
+        let cfg = NormaliseConfig {
+            high_percentile: 95.0,
+            invalid_grey: 211,
+        };
+        let mut valid: Vec<f32> = data.iter().copied().filter(|&d| is_valid(d)).collect();
+        let scale = percentile(&mut valid, 95.0).unwrap();
+        let want: Vec<u8> = data
+            .iter()
+            .map(|&d| {
+                if !d.is_finite() || d < 0.0 {
+                    211
+                } else {
+                    (255.0 * d / scale).min(255.0).round() as u8
+                }
+            })
+            .collect();
+        let map = DisparityMap::new(FrameSize::new(40, 25), data).unwrap();
+        assert_eq!(normalise(&map, &cfg).as_raw(), &want);
+        let zero = DisparityMap::new(FrameSize::new(40, 1), vec![0.0; 40]).unwrap();
+        assert_eq!(normalise(&zero, &cfg).as_raw(), &vec![0; 40]);
+    }
+
     #[test]
     fn degenerate_maps() {
         let size = FrameSize::new(2, 2);

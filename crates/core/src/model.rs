@@ -120,7 +120,9 @@ pub fn network_input(map: &image::GrayImage, spec: &ModelSpec) -> Vec<f32> {
 }
 
 /// `image::imageops::resize(map, w, h, FilterType::Triangle)` for grey maps, bit for bit (a
-/// test compares them on up- and down-scales of odd sizes), at a tenth of its time: the same
+/// test compares them on up- and down-scales of odd sizes), at a tenth of its time. Bit for
+/// bit matters: the shipped model was trained on image's output, and a resampling crate with
+/// its own arithmetic (fixed-point SIMD) would feed it other inputs. The same
 /// separable passes — rows first into f32, then columns, rounded and clamped — with the same
 /// weights and the same order of sums, but the first pass runs along whole rows, so it
 /// vectorises (image's generic per-pixel loops took 1.5 ms of the navigation cycle's

@@ -1291,6 +1291,36 @@ mod tests {
         s
     }
 
+    /// The band cost volume (compiled with the vector popcount where the CPU has it) equals
+    /// its definition, `popcount(left[x] ^ right[x − o(x) − k])` or `max_cost` off the image,
+    /// on random descriptors and offsets, near the left edge included.
+    #[test]
+    fn band_costs_are_hamming_distances() {
+        let mut seed = 17u64;
+        let (w, h, max_cost) = (97, 3, 62u8);
+        let word = |s: &mut u64| (lcg(s) as u64) << 32 | lcg(s) as u64;
+        let left: Vec<u64> = (0..w * h).map(|_| word(&mut seed)).collect();
+        let right: Vec<u64> = (0..w * h).map(|_| word(&mut seed)).collect();
+        let off: Vec<u16> = (0..w * h).map(|_| (lcg(&mut seed) % 40) as u16).collect();
+        let mut out = Vec::new();
+        cost_volume_into(&left, &right, &off, w, max_cost, &mut out);
+        assert_eq!(out.len(), w * h * K);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                for k in 0..K {
+                    let d = off[i] as usize + k;
+                    let want = if d <= x {
+                        (left[i] ^ right[y * w + x - d]).count_ones() as u8
+                    } else {
+                        max_cost
+                    };
+                    assert_eq!(out[i * K + k], want, "x {x} y {y} k {k}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn shifted_step_by_hand() {
         // The previous pixel's band starts 2 disparities lower (shift 2): its index j is this
