@@ -1,5 +1,5 @@
-//! Direct convolution on AVX-512: the lean runtime's convolutions without im2col and
-//! without repacking anything per call.
+//! Direct convolution on AVX-512 (or AVX2 + FMA): the lean runtime's convolutions without
+//! im2col and without repacking anything per call.
 //!
 //! The network's activations are channel planes (`[c][h][w]`), so for a run of output pixels
 //! that are consecutive in memory, one tap of the kernel — input channel `c`, shift `(dy, dx)`
@@ -35,16 +35,37 @@ const MAX_SHIFTS: usize = 8;
 /// with them; 3x3 16→16: 112 without, 80 with).
 const PF: usize = 2 * TILE;
 
-/// Whether this CPU runs the direct kernels.
-pub(crate) fn available() -> bool {
+/// Which direct kernel this CPU runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Isa {
+    /// 16-lane registers, 48-pixel tiles, mask registers for the padding.
+    Avx512,
+    /// 8-lane registers and 8-pixel tiles (16 registers hold no more than the 8 accumulators
+    /// of one block, the inputs and a broadcast), vector masks for the padding.
+    Avx2,
+}
+
+/// The direct kernel of this CPU, if it has one (AVX-512F, or AVX2 with FMA).
+pub(crate) fn isa() -> Option<Isa> {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("avx512f")
+        if std::is_x86_feature_detected!("avx512f") {
+            Some(Isa::Avx512)
+        } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            Some(Isa::Avx2)
+        } else {
+            None
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        false
+        None
     }
+}
+
+/// Whether this CPU runs the direct kernels.
+pub(crate) fn available() -> bool {
+    isa().is_some()
 }
 
 /// Weights `[c_out, taps]` in blocks of [`MR`] output channels, each block `[taps][MR]`
@@ -256,6 +277,16 @@ impl<'a> Band<'a> {
 /// `out` must be valid for those writes, and nothing else may access them meanwhile. The
 /// input, bias and residual are checked here.
 pub(crate) unsafe fn run(conv: &Direct, band: &Band, out: *mut f32, out_plane: usize) {
+    let isa = isa().expect("the direct kernels need AVX-512F, or AVX2 and FMA");
+    // SAFETY: the caller's contract.
+    unsafe { run_on(isa, conv, band, out, out_plane) }
+}
+
+/// [`run`] on the kernel for `isa`, which the CPU must have (checked).
+///
+/// # Safety
+/// As [`run`].
+unsafe fn run_on(isa: Isa, conv: &Direct, band: &Band, out: *mut f32, out_plane: usize) {
     let (y0, y1) = band.rows;
     let w = band.width;
     let len = (y1 - y0) * w;
@@ -273,16 +304,22 @@ pub(crate) unsafe fn run(conv: &Direct, band: &Band, out: *mut f32, out_plane: u
         assert!(r.len() >= (conv.c_out() - 1) * plane + start + len);
     }
     #[cfg(target_arch = "x86_64")]
-    {
-        assert!(available(), "the direct kernels need AVX-512F");
-        // SAFETY: AVX-512F is present; the checks above bound every unmasked read, and the
-        // caller vouches for the writes.
-        unsafe { kernel::run(conv, band, out, out_plane) }
+    match isa {
+        // SAFETY (both): the kernel's instructions are present (checked); the checks above
+        // bound every unmasked read, and the caller vouches for the writes.
+        Isa::Avx512 => {
+            assert!(std::is_x86_feature_detected!("avx512f"));
+            unsafe { kernel::run(conv, band, out, out_plane) }
+        }
+        Isa::Avx2 => {
+            assert!(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"));
+            unsafe { kernel_avx2::run(conv, band, out, out_plane) }
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (out, out_plane);
-        unreachable!("direct kernels are x86_64 only; available() is false here");
+        let _ = (isa, out, out_plane);
+        unreachable!("direct kernels are x86_64 only; isa() is None here");
     }
 }
 
@@ -430,6 +467,179 @@ mod kernel {
     }
 }
 
+/// The kernel of [`kernel`] on AVX2 + FMA: the same taps, packed weights, order of the sums
+/// and epilogue. Sixteen registers hold 12 accumulators: tiles of 24 pixels (three registers)
+/// by half a block (4 output channels), so each tap's three input loads and four weight
+/// broadcasts feed 12 fused multiply-adds; the two halves of a block re-read the tile's
+/// inputs from L1. Vector masks for the padding and the tail; tiles whose every tap is
+/// inside the map load without them.
+#[cfg(target_arch = "x86_64")]
+mod kernel_avx2 {
+    use super::{Band, Direct, MAX_SHIFTS, MR};
+    use std::arch::x86_64::*;
+
+    /// Registers per tile row (8 lanes each).
+    const NV: usize = 2;
+    /// Output pixels per tile.
+    const T: usize = 8 * NV;
+    /// Output channels per pass over a tile: half a block.
+    const HALF: usize = MR / 2;
+    /// Prefetch distance of a 1x1's inputs, values: as far ahead as the AVX-512 kernel's.
+    const PF: usize = super::PF;
+
+    /// See [`super::run`]; AVX2 and FMA must be present.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn run(conv: &Direct, band: &Band, out: *mut f32, out_plane: usize) {
+        // SAFETY: as in `kernel::run`.
+        unsafe { run_unchecked(conv, band, out, out_plane) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(unsafe_op_in_unsafe_fn)]
+    unsafe fn run_unchecked(conv: &Direct, band: &Band, out: *mut f32, out_plane: usize) {
+        let (y0, y1) = band.rows;
+        let w = band.width;
+        let len = (y1 - y0) * w;
+        let ntaps = conv.taps.len();
+        let (ndy, ndx) = (conv.dys.len(), conv.dxs.len());
+        let offs: Vec<(isize, usize)> = conv
+            .taps
+            .iter()
+            .map(|&(p, dy, dx)| {
+                let dyi = conv.dys.iter().position(|&d| d == dy).expect("listed");
+                let dxi = conv.dxs.iter().position(|&d| d == dx).expect("listed");
+                (
+                    (p * band.in_plane) as isize + dy as isize * w as isize + dx as isize,
+                    dyi * ndx + dxi,
+                )
+            })
+            .collect();
+        let spatial = conv.dys != [0] || conv.dxs != [0];
+        let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let ones = _mm256_set1_epi32(-1);
+        let mut masks = [[_mm256_setzero_si256(); NV]; MAX_SHIFTS * MAX_SHIFTS];
+        let base = band.input.as_ptr().wrapping_add((y0 - band.r0) * w);
+        let blocks = conv.c_out().div_ceil(MR);
+        let hv = band.height as i32;
+        // lo <= v < hi, as v > lo − 1 and hi > v.
+        let within = |v: __m256i, lo: i32, hi: i32| {
+            _mm256_and_si256(
+                _mm256_cmpgt_epi32(v, _mm256_set1_epi32(lo - 1)),
+                _mm256_cmpgt_epi32(_mm256_set1_epi32(hi), v),
+            )
+        };
+        let mut q0 = 0;
+        while q0 < len {
+            let n = (len - q0).min(T);
+            let tail: [__m256i; NV] = std::array::from_fn(|v| {
+                _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32 - 8 * v as i32), iota)
+            });
+            let mut full = n == T;
+            if spatial {
+                // Lane coordinates; x past the row's end wraps to the next row.
+                let (ty, tx) = ((y0 + q0 / w) as i32, (q0 % w) as i32);
+                let (mut xs, mut ys) = ([0i32; T], [0i32; T]);
+                for l in 0..T {
+                    let (mut x, mut y) = (tx + l as i32, ty);
+                    while x >= w as i32 {
+                        x -= w as i32;
+                        y += 1;
+                    }
+                    (xs[l], ys[l]) = (x, y);
+                }
+                for v in 0..NV {
+                    let x = _mm256_loadu_si256(xs.as_ptr().add(8 * v) as *const __m256i);
+                    let y = _mm256_loadu_si256(ys.as_ptr().add(8 * v) as *const __m256i);
+                    let mut rows = [_mm256_setzero_si256(); MAX_SHIFTS];
+                    for (r, &dy) in rows.iter_mut().zip(&conv.dys) {
+                        *r = _mm256_and_si256(within(y, -dy, hv - dy), tail[v]);
+                    }
+                    for (xi, &dx) in conv.dxs.iter().enumerate() {
+                        let col = within(x, -dx, w as i32 - dx);
+                        for (yi, &r) in rows.iter().enumerate().take(ndy) {
+                            let m = _mm256_and_si256(r, col);
+                            full &= _mm256_testc_si256(m, ones) != 0;
+                            masks[yi * ndx + xi][v] = m;
+                        }
+                    }
+                }
+            } else {
+                masks[0] = tail;
+            }
+            let src = base.wrapping_add(q0);
+            for b in 0..blocks {
+                let rows = (conv.c_out() - b * MR).min(MR);
+                for h in 0..rows.div_ceil(HALF) {
+                    let wb = conv.packed.w.as_ptr().add(b * ntaps * MR + h * HALF);
+                    let prefetch = b == 0 && h == 0 && !spatial;
+                    let acc = if full {
+                        taps_sum::<false>(&offs, &masks, src, wb, prefetch)
+                    } else {
+                        taps_sum::<true>(&offs, &masks, src, wb, prefetch)
+                    };
+                    for (r, a) in acc.iter().enumerate().take(rows - h * HALF) {
+                        let co = b * MR + h * HALF + r;
+                        let bias = _mm256_set1_ps(band.bias[co]);
+                        let dst = out.wrapping_add(co * out_plane + q0);
+                        for v in 0..NV {
+                            let mut val = _mm256_add_ps(a[v], bias);
+                            if let Some((res, plane, start)) = band.residual {
+                                let rp = res.as_ptr().wrapping_add(co * plane + start + q0 + 8 * v);
+                                val = _mm256_add_ps(val, _mm256_maskload_ps(rp, tail[v]));
+                            }
+                            if band.relu {
+                                val = _mm256_max_ps(val, _mm256_setzero_ps());
+                            }
+                            _mm256_maskstore_ps(dst.wrapping_add(8 * v), tail[v], val);
+                        }
+                    }
+                }
+            }
+            q0 += T;
+        }
+    }
+
+    /// One tile's sums over the taps for half a block of output channels (`wb` points at the
+    /// half's first weight of tap 0; taps are [`MR`] apart). `MASKED`: load through the masks,
+    /// else every lane of every tap is inside the map.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(unsafe_op_in_unsafe_fn)]
+    unsafe fn taps_sum<const MASKED: bool>(
+        offs: &[(isize, usize)],
+        masks: &[[__m256i; NV]],
+        src: *const f32,
+        wb: *const f32,
+        prefetch: bool,
+    ) -> [[__m256; NV]; HALF] {
+        let mut acc = [[_mm256_setzero_ps(); NV]; HALF];
+        for (t, &(off, m)) in offs.iter().enumerate() {
+            let p = src.wrapping_offset(off);
+            if prefetch {
+                _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(PF) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(PF + 16) as *const i8);
+            }
+            // SAFETY: m < ndy · ndx <= MAX_SHIFTS², the masks' length; an unmasked lane
+            // reads a pixel inside the map, which `super::run` checked is in the input
+            // (masked lanes read nothing; unmasked tiles have every lane inside).
+            let xv: [__m256; NV] = if MASKED {
+                let m = masks.get_unchecked(m);
+                std::array::from_fn(|v| _mm256_maskload_ps(p.wrapping_add(8 * v), m[v]))
+            } else {
+                std::array::from_fn(|v| _mm256_loadu_ps(p.wrapping_add(8 * v)))
+            };
+            let wt = wb.add(t * MR);
+            for (r, a) in acc.iter_mut().enumerate() {
+                let wr = _mm256_broadcast_ss(&*wt.add(r));
+                for v in 0..NV {
+                    a[v] = _mm256_fmadd_ps(wr, xv[v], a[v]);
+                }
+            }
+        }
+        acc
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -512,6 +722,104 @@ mod tests {
         assert!(!Shape::supported(3, 3, 3, 1));
         assert!(!Shape::supported(3, 9, 1, 4));
         assert!(!Shape::supported(0, 3, 1, 1));
+    }
+
+    /// The kernels this CPU has.
+    fn kernels() -> Vec<Isa> {
+        let mut k = Vec::new();
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                k.push(Isa::Avx512);
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                k.push(Isa::Avx2);
+            }
+        }
+        if k.is_empty() {
+            eprintln!("notice: this CPU has no direct kernel; nothing to test");
+        }
+        k
+    }
+
+    /// Every kernel against the convolution's definition (in f64, zero padding, from the
+    /// unpacked weights): 11 output channels (a full block, a partial one, a partial half),
+    /// a 13x17 map (tiles across row ends, inside and on the border) and a 4x5 one (a tile
+    /// spans several rows), stride 1 and 2 (through the phases), a band of rows with the
+    /// input starting above it, bias, residual and ReLU.
+    #[test]
+    fn every_kernel_equals_the_definition() {
+        let mut seed = 7u64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        for isa in kernels() {
+            for &(c_in, k, stride) in &[(3, 3, 1), (2, 7, 2), (5, 1, 2), (4, 1, 1), (2, 5, 1)] {
+                for &(h, w) in &[(13usize, 17usize), (4, 5)] {
+                    let c_out = 11;
+                    let pad = k / 2;
+                    let (oh, ow) = (
+                        (h + 2 * pad - k) / stride + 1,
+                        (w + 2 * pad - k) / stride + 1,
+                    );
+                    let wt: Vec<f32> = (0..c_out * c_in * k * k).map(|_| rnd()).collect();
+                    let bias: Vec<f32> = (0..c_out).map(|_| rnd()).collect();
+                    let x: Vec<f32> = (0..c_in * h * w).map(|_| rnd()).collect();
+                    let res: Vec<f32> = (0..c_out * oh * ow).map(|_| rnd()).collect();
+                    let shape = Shape { c_in, k, stride };
+                    let d = Direct::new(shape, &wt, c_out);
+                    let input = if stride == 1 {
+                        x.clone()
+                    } else {
+                        let mut p = Vec::new();
+                        phases(&x, c_in, (h, w), k > 1, &mut p);
+                        p
+                    };
+                    // Output rows 1..oh (all but the first), the input from row 0.
+                    let (y0, y1) = (1, oh);
+                    let len = (y1 - y0) * ow;
+                    let mut out = vec![f32::NAN; c_out * len];
+                    let band = Band::new((&input, oh * ow, 0), (oh, ow), (y0, y1), &bias)
+                        .relu(true)
+                        .residual(Some((&res, oh * ow, y0 * ow)));
+                    // SAFETY: `out` holds c_out planes of `len` values.
+                    unsafe { run_on(isa, &d, &band, out.as_mut_ptr(), len) };
+                    for co in 0..c_out {
+                        for y in y0..y1 {
+                            for xo in 0..ow {
+                                let mut want = bias[co] as f64;
+                                for ci in 0..c_in {
+                                    for i in 0..k {
+                                        for j in 0..k {
+                                            let yy = (y * stride + i) as i64 - pad as i64;
+                                            let xx = (xo * stride + j) as i64 - pad as i64;
+                                            if yy < 0 || xx < 0 || yy >= h as i64 || xx >= w as i64
+                                            {
+                                                continue;
+                                            }
+                                            want += wt[((co * c_in + ci) * k + i) * k + j] as f64
+                                                * x[(ci * h + yy as usize) * w + xx as usize]
+                                                    as f64;
+                                        }
+                                    }
+                                }
+                                want += res[(co * oh + y) * ow + xo] as f64;
+                                let want = want.max(0.0);
+                                let got = out[co * len + (y - y0) * ow + xo] as f64;
+                                assert!(
+                                    (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                                    "{isa:?} c_in {c_in} k {k} s {stride} {h}x{w}: \
+                                     ({co}, {y}, {xo}) {got} vs {want}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// A band whose input lacks a row the kernel reads is refused (before any kernel runs),

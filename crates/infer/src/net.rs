@@ -1045,10 +1045,10 @@ impl Network {
 
     /// How this CPU runs the convolutions, for reports.
     pub fn convolutions() -> &'static str {
-        if direct::available() {
-            "direct AVX-512 convolutions"
-        } else {
-            "im2col + GEMM"
+        match direct::isa() {
+            Some(direct::Isa::Avx512) => "direct AVX-512 convolutions",
+            Some(direct::Isa::Avx2) => "direct AVX2 convolutions",
+            None => "im2col + GEMM",
         }
     }
 
