@@ -468,11 +468,13 @@ mod kernel {
 }
 
 /// The kernel of [`kernel`] on AVX2 + FMA: the same taps, packed weights, order of the sums
-/// and epilogue. Sixteen registers hold 12 accumulators: tiles of 24 pixels (three registers)
-/// by half a block (4 output channels), so each tap's three input loads and four weight
-/// broadcasts feed 12 fused multiply-adds; the two halves of a block re-read the tile's
-/// inputs from L1. Vector masks for the padding and the tail; tiles whose every tap is
-/// inside the map load without them.
+/// and epilogue. Tiles of 16 pixels (two registers) by half a block (4 output channels): each
+/// tap's two input loads and four weight broadcasts feed 8 fused multiply-adds, enough to
+/// keep both FMA pipes busy; the two halves of a block re-read the tile's inputs from L1.
+/// (Twelve accumulators, 24 pixels, leave no register for the compiler, which then spills one
+/// every tap: 37–40 against 66–74 GFLOP/s single-threaded for a 3x3; 24-pixel tiles written
+/// in assembly gained on lone 1x1 layers but lost in the network.) Vector masks for the
+/// padding and the tail; tiles whose every tap is inside the map load without them.
 #[cfg(target_arch = "x86_64")]
 mod kernel_avx2 {
     use super::{Band, Direct, MAX_SHIFTS, MR};
