@@ -536,7 +536,9 @@ mod kernel_avx2 {
             let tail: [__m256i; NV] = std::array::from_fn(|v| {
                 _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32 - 8 * v as i32), iota)
             });
-            let mut full = n == T;
+            // Every lane of the tile is an output pixel.
+            let whole = n == T;
+            let mut full = whole;
             if spatial {
                 // Lane coordinates; x past the row's end wraps to the next row.
                 let (ty, tx) = ((y0 + q0 / w) as i32, (q0 % w) as i32);
@@ -587,12 +589,25 @@ mod kernel_avx2 {
                             let mut val = _mm256_add_ps(a[v], bias);
                             if let Some((res, plane, start)) = band.residual {
                                 let rp = res.as_ptr().wrapping_add(co * plane + start + q0 + 8 * v);
-                                val = _mm256_add_ps(val, _mm256_maskload_ps(rp, tail[v]));
+                                val = _mm256_add_ps(
+                                    val,
+                                    if whole {
+                                        _mm256_loadu_ps(rp)
+                                    } else {
+                                        _mm256_maskload_ps(rp, tail[v])
+                                    },
+                                );
                             }
                             if band.relu {
                                 val = _mm256_max_ps(val, _mm256_setzero_ps());
                             }
-                            _mm256_maskstore_ps(dst.wrapping_add(8 * v), tail[v], val);
+                            // A masked store is slow on AMD's cores (store-heavy layers
+                            // spent a fifth of their time in them): the tail only.
+                            if whole {
+                                _mm256_storeu_ps(dst.wrapping_add(8 * v), val);
+                            } else {
+                                _mm256_maskstore_ps(dst.wrapping_add(8 * v), tail[v], val);
+                            }
                         }
                     }
                 }

@@ -5,6 +5,7 @@
 //! the same run, rounds interleaved so that both see the same load on this shared machine.
 //! Medians over every timed pass; BENCH_ROUNDS rounds (default 2) of BENCH_FORWARDS forward
 //! passes (default 5) and BENCH_STEPS steps (default 3) each, after one warm-up of each.
+//! dfinfer's lean runtime runs the same exported weights in a child process, like PyTorch.
 //! Writes target/bench/model.json and target/bench/model.md.
 
 use burn::module::Module;
@@ -29,7 +30,46 @@ fn median(mut v: Vec<f64>) -> Option<f64> {
     Some(v[v.len() / 2])
 }
 
+/// Set in the child process that times the lean runtime (see [`lean_child`]).
+const LEAN_CHILD: &str = "DEEPFLY_BENCH_LEAN_CHILD";
+
+/// The lean runtime timed in a process of its own, as PyTorch is: in the bench's own process
+/// it would run after Burn's training steps, among Burn's worker threads and its heap (there
+/// it measured 21–22 ms against 14–16 ms alone on an AVX-512 machine). Arguments: weights,
+/// input (little-endian f32), forward passes; prints one JSON line `{"forward_ms": [..]}`
+/// after one untimed pass, as the others had their warm-up.
+fn lean_child(spec: &str) {
+    let mut it = spec.split('\n');
+    let (weights, input, n) = (
+        it.next().expect("weights"),
+        it.next().expect("input"),
+        it.next()
+            .and_then(|v| v.parse::<usize>().ok())
+            .expect("passes"),
+    );
+    let bytes = std::fs::read(input).expect("reading the input");
+    let x: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let mut lean =
+        deepfly_infer::net::Network::load(std::path::Path::new(weights)).expect("lean load");
+    let _ = lean.forward(&x).expect("lean forward");
+    let ms: Vec<f64> = (0..n)
+        .map(|_| {
+            let t = Instant::now();
+            let _ = lean.forward(&x).expect("lean forward");
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    println!("{}", serde_json::json!({ "forward_ms": ms }));
+}
+
 fn main() {
+    if let Ok(spec) = std::env::var(LEAN_CHILD) {
+        lean_child(&spec);
+        return;
+    }
     let (rounds, forwards, steps) = (
         env("BENCH_ROUNDS", 2),
         env("BENCH_FORWARDS", 5),
@@ -154,14 +194,37 @@ fn main() {
             ),
             Err(e) => eprintln!("PyTorch peer not run: {e}"),
         }
-        // dfinfer's lean runtime last in the round, when Burn's and PyTorch's worker threads
-        // are idle: one untimed pass, as the others had their warm-up.
+        // dfinfer's lean runtime last in the round, in a process of its own (`lean_child`).
         eprintln!("round {}/{rounds}: lean", round + 1);
-        let _ = lean.forward(&x1_values).expect("lean forward");
-        for _ in 0..forwards {
-            let t = Instant::now();
-            let _ = lean.forward(&x1_values).expect("lean forward");
-            lf.push(t.elapsed().as_secs_f64() * 1e3);
+        let child = std::env::current_exe().and_then(|exe| {
+            std::process::Command::new(exe)
+                .env(
+                    LEAN_CHILD,
+                    format!(
+                        "{}\n{}\n{forwards}",
+                        weights.display(),
+                        input_file.display()
+                    ),
+                )
+                .output()
+        });
+        match child {
+            Ok(o) if o.status.success() => lf.extend(
+                String::from_utf8_lossy(&o.stdout)
+                    .lines()
+                    .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                    .and_then(|v| {
+                        v["forward_ms"]
+                            .as_array()
+                            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect::<Vec<_>>())
+                    })
+                    .unwrap_or_default(),
+            ),
+            Ok(o) => eprintln!(
+                "lean runtime child failed: {}",
+                String::from_utf8_lossy(&o.stderr)
+            ),
+            Err(e) => eprintln!("lean runtime child not run: {e}"),
         }
     }
     let (bf, bs, tf, ts, lf) = (median(bf), median(bs), median(tf), median(ts), median(lf));
@@ -243,8 +306,8 @@ fn main() {
          | forward, batch 1 (ms) | {} | {} | {} |\n\
          | training step, batch 6 (ms) | {} | {} | {} |\n\
          | training images/s | {} | {} | |\n\n\
-         dfinfer's lean runtime (no Burn; batch norm folded, {conv}), same weights: \
-         forward, batch 1 {} ms, {} of PyTorch's (largest difference to Burn's outputs, relative to 1 + |Burn's|, {parity:.1e}; \
+         dfinfer's lean runtime (no Burn; batch norm folded, {conv}; in a process of its own, \
+         as PyTorch), same weights: forward, batch 1 {} ms, {} of PyTorch's (largest difference to Burn's outputs, relative to 1 + |Burn's|, {parity:.1e}; \
          to PyTorch's on the same exported weights, {tp}).\n\n\
          Targets: training step within 1.5x of PyTorch; lean forward at most 0.3x PyTorch's.\n",
         f(bf),
