@@ -218,6 +218,23 @@ impl Direct {
     pub(crate) fn c_out(&self) -> usize {
         self.packed.c_out
     }
+
+    /// Per tap, for the kernels: the offset of its read from the output pixel's own input
+    /// position in `band`'s input, and the index of its mask (row shift × column shift).
+    fn tap_reads(&self, band: &Band) -> Vec<(isize, usize)> {
+        let (w, ndx) = (band.width as isize, self.dxs.len());
+        self.taps
+            .iter()
+            .map(|&(p, dy, dx)| {
+                let dyi = self.dys.iter().position(|&d| d == dy).expect("listed");
+                let dxi = self.dxs.iter().position(|&d| d == dx).expect("listed");
+                (
+                    (p * band.in_plane) as isize + dy as isize * w + dx as isize,
+                    dyi * ndx + dxi,
+                )
+            })
+            .collect()
+    }
 }
 
 /// Where a band of output reads its input and writes its output.
@@ -345,20 +362,7 @@ mod kernel {
         let len = (y1 - y0) * w;
         let ntaps = conv.taps.len();
         let (ndy, ndx) = (conv.dys.len(), conv.dxs.len());
-        // Per tap: the offset of its read from the output pixel's own input position, and
-        // its mask (row shift × column shift).
-        let offs: Vec<(isize, usize)> = conv
-            .taps
-            .iter()
-            .map(|&(p, dy, dx)| {
-                let dyi = conv.dys.iter().position(|&d| d == dy).expect("listed");
-                let dxi = conv.dxs.iter().position(|&d| d == dx).expect("listed");
-                (
-                    (p * band.in_plane) as isize + dy as isize * w as isize + dx as isize,
-                    dyi * ndx + dxi,
-                )
-            })
-            .collect();
+        let offs = conv.tap_reads(band);
         let masked = conv.dys != [0] || conv.dxs != [0];
         let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
         let (wv, hv) = (_mm512_set1_epi32(w as i32), band.height as i32);
@@ -504,18 +508,7 @@ mod kernel_avx2 {
         let len = (y1 - y0) * w;
         let ntaps = conv.taps.len();
         let (ndy, ndx) = (conv.dys.len(), conv.dxs.len());
-        let offs: Vec<(isize, usize)> = conv
-            .taps
-            .iter()
-            .map(|&(p, dy, dx)| {
-                let dyi = conv.dys.iter().position(|&d| d == dy).expect("listed");
-                let dxi = conv.dxs.iter().position(|&d| d == dx).expect("listed");
-                (
-                    (p * band.in_plane) as isize + dy as isize * w as isize + dx as isize,
-                    dyi * ndx + dxi,
-                )
-            })
-            .collect();
+        let offs = conv.tap_reads(band);
         let spatial = conv.dys != [0] || conv.dxs != [0];
         let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
         let ones = _mm256_set1_epi32(-1);
