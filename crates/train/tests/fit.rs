@@ -51,8 +51,8 @@ fn config(root: &Path, ds: &Path, edits: &[(&str, &str)]) -> PathBuf {
     p
 }
 
-/// Overfitting 12 maps without augmentation drives the training loss near zero: the
-/// network, the loss and the optimiser really learn.
+/// Overfitting 12 maps without augmentation (and without weight decay or a rate step) drives
+/// the training loss near zero: the network, the loss and the optimiser really learn.
 #[test]
 fn overfits_a_dozen_maps() {
     let dir = tempfile::tempdir().unwrap();
@@ -62,9 +62,11 @@ fn overfits_a_dozen_maps() {
         &ds,
         &[
             ("iterations = 300", "iterations = 400"),
+            ("batch = 6", "batch = 12"),
+            ("base_lr = 0.01", "base_lr = 0.003"),
             ("mirror_probability = 0.5", "mirror_probability = 0.0"),
             ("smooth_probability = 0.5", "smooth_probability = 0.0"),
-            ("step = 200", "step = 300"),
+            ("step = 200", "step = 1000"),
             ("weight_decay = 0.0001", "weight_decay = 0.0"),
         ],
     );
@@ -77,7 +79,11 @@ fn overfits_a_dozen_maps() {
     })
     .unwrap();
     let (first, last) = (r.first_loss.unwrap(), r.last_loss.unwrap());
-    // Unit targets: a first loss near Σ(0.5²)·12/2 ≈ 1.5; the last within 2 % of it.
+    // The last loss within 2 % of the first (5.5 from the He-initialised network). One batch
+    // holds the dozen maps, so batch norm's statistics are the same at every step and this is
+    // plain gradient descent; with batches of 6 at rate 0.01 the loss levelled off at 0.14
+    // (2.4 % of the first) on an AMD Zen 3 and below 2 % on an AVX-512 machine, whose
+    // kernels round differently. Here: 0.031 after 400 steps (0.6 %), still falling.
     assert!(last < 0.02 * first, "loss {first} → {last}");
     let csv = fs::read_to_string(run.join("metrics.csv")).unwrap();
     assert!(csv.starts_with("iteration,phase,lr,loss"));
