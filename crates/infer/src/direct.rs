@@ -40,8 +40,8 @@ const PF: usize = 2 * TILE;
 pub(crate) enum Isa {
     /// 16-lane registers, 48-pixel tiles, mask registers for the padding.
     Avx512,
-    /// 8-lane registers and 8-pixel tiles (16 registers hold no more than the 8 accumulators
-    /// of one block, the inputs and a broadcast), vector masks for the padding.
+    /// 8-lane registers, 16-pixel tiles by half a block (8 accumulators), vector masks for
+    /// the padding.
     Avx2,
 }
 
