@@ -754,9 +754,10 @@ mod tests {
 
     /// Every kernel against the convolution's definition (in f64, zero padding, from the
     /// unpacked weights): 11 output channels (a full block, a partial one, a partial half),
-    /// a 13x17 map (tiles across row ends, inside and on the border) and a 4x5 one (a tile
-    /// spans several rows), stride 1 and 2 (through the phases), a band of rows with the
-    /// input starting above it, bias, residual and ReLU.
+    /// a 13x17 map (tiles across row ends, on the border), a 4x5 one (a tile spans several
+    /// rows) and a 16x100 one (spatial kernels' tiles wholly inside the map too, which load
+    /// without masks), stride 1 and 2 (through the phases), a band of rows with the input
+    /// starting above it, bias, residual and ReLU.
     #[test]
     fn every_kernel_equals_the_definition() {
         let mut seed = 7u64;
@@ -768,7 +769,7 @@ mod tests {
         };
         for isa in kernels() {
             for &(c_in, k, stride) in &[(3, 3, 1), (2, 7, 2), (5, 1, 2), (4, 1, 1), (2, 5, 1)] {
-                for &(h, w) in &[(13usize, 17usize), (4, 5)] {
+                for &(h, w) in &[(13usize, 17usize), (4, 5), (16, 100)] {
                     let c_out = 11;
                     let pad = k / 2;
                     let (oh, ow) = (
