@@ -3,7 +3,7 @@
 //! 1. One cycle (rectify + stereo + normalise + network + decode) on simulated 640x368
 //!    manoeuvres in six environments, with the shipped model (models/demo.safetensors); stage
 //!    medians over BENCH_RUNS passes (default 3) over the pairs. Target: ≤ 50 ms median on
-//!    this 2-core machine. The paper's full-size network is timed by deepfly-train's `model`
+//!    this 2-core machine. The same with four paths at full size (`fine_paths = 4`), by turns. The paper's full-size network is timed by deepfly-train's `model`
 //!    bench (lean runtime against PyTorch); its number from target/bench/model.json is added
 //!    here when that file exists.
 //! 2. Peak resident memory of `dfinfer fly` (release) over simulated flights. Target: ≤ 200 MB.
@@ -49,6 +49,10 @@ struct Report {
     paper_network_ms: Option<f64>,
     /// The cycle with the paper's network in place of the shipped one.
     paper_cycle_ms: Option<f64>,
+    /// The cycle and its matching with four paths at full size (`fine_paths = 4`), run by
+    /// turns with the default's.
+    four_paths_cycle_ms: f64,
+    four_paths_stereo_ms: f64,
     flight_peak_rss_mb: Option<f64>,
     flights: usize,
 }
@@ -83,20 +87,27 @@ fn main() {
             (s.a.image, s.b.image)
         })
         .collect();
-    let net = Network::load(&model).expect("the shipped model loads");
-    let mut p = Pipeline::new(
-        Some(net),
-        Planner::Network,
-        Intrinsics::BEBOP1,
-        SgmConfig::default(),
-    )
-    .expect("pipeline");
+    let pipeline = |sgm: SgmConfig| {
+        let net = Network::load(&model).expect("the shipped model loads");
+        Pipeline::new(Some(net), Planner::Network, Intrinsics::BEBOP1, sgm).expect("pipeline")
+    };
+    let mut p = pipeline(SgmConfig::default());
+    let mut p4 = pipeline(SgmConfig {
+        fine_paths: 4,
+        ..SgmConfig::default()
+    });
     // Warm-up: working memory, thread pools.
     let _ = p.run(&pairs[0].0, &pairs[0].1, false);
+    let _ = p4.run(&pairs[0].0, &pairs[0].1, false);
     let mut t: [Vec<f64>; 6] = Default::default();
+    let (mut t4, mut s4) = (Vec::new(), Vec::new());
     let mut rejected = 0;
     for _ in 0..runs {
         for (a, b) in &pairs {
+            if let Ok(o) = p4.run(a, b, false) {
+                t4.push(o.times.total);
+                s4.push(o.times.stereo);
+            }
             match p.run(a, b, false) {
                 Ok(o) => {
                     let s = o.times;
@@ -168,6 +179,8 @@ fn main() {
         cycle,
         paper_network_ms,
         paper_cycle_ms,
+        four_paths_cycle_ms: median(t4),
+        four_paths_stereo_ms: median(s4),
         flight_peak_rss_mb: rss,
         flights,
     };
@@ -188,6 +201,8 @@ fn main() {
          | rectify (features, motion, warps) | {:.1} |\n| stereo | {:.1} |\n\
          | normalise | {:.1} |\n| network | {:.1} |\n| decode + waypoint | {:.1} |\n\
          | **cycle** (target ≤ 50 ms) | **{:.1}** |\n\n\
+         With four paths at full size (`fine_paths = 4`, by turns with the above): stereo {:.1} ms, \
+         cycle {:.1} ms.\n\n\
          With the paper's ResNet-51 at 640x368 (lean runtime, target/bench/model.md): network {}, \
          cycle {}.\n\n\
          Peak resident memory of `dfinfer fly` over {} simulated flights: {} (target ≤ 200 MB).\n",
@@ -202,6 +217,8 @@ fn main() {
         c.network_ms,
         c.decode_ms,
         c.total_ms,
+        report.four_paths_stereo_ms,
+        report.four_paths_cycle_ms,
         opt(report.paper_network_ms, "ms"),
         opt(report.paper_cycle_ms, "ms"),
         report.flights,

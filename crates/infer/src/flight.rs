@@ -73,6 +73,8 @@ pub struct FlyFile {
     pub manoeuvre: ManoeuvreConfig,
     /// The MAVLink link (`--link mavlink:...`).
     pub mavlink: MavlinkConfig,
+    /// Dense matching in every cycle (deepfly-stereo).
+    pub stereo: SgmConfig,
 }
 
 enum Source {
@@ -153,6 +155,8 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
     }
     cfg.validate().map_err(anyhow::Error::msg)?;
     file.manoeuvre.validate().map_err(anyhow::Error::msg)?;
+    // A bad [stereo] setting is an error before the first flight, not in it.
+    deepfly_stereo::Matcher::new(file.stereo).context("[stereo] of --config")?;
     let source = parse_source(&a.source)?;
     let is_sim = matches!(source, Source::Sim { .. });
     let link = a
@@ -216,7 +220,7 @@ pub fn run(a: &FlyArgs) -> Result<ExitCode> {
         } else {
             None
         };
-        let mut p = Pipeline::new(net, planner, camera, SgmConfig::default())?;
+        let mut p = Pipeline::new(net, planner, camera, file.stereo)?;
         let dir = a.out.join(&name);
         let record = a.record.as_ref().map(|r| r.join(&name));
         let mut log = FlightLog::create(

@@ -118,6 +118,10 @@ pub struct Pair {
     /// Disparities searched (0 .. N-1).
     #[arg(long, default_value_t = 64)]
     pub max_disparity: usize,
+    /// Aggregation paths at full size (coarse to fine, 64+ disparities): 8, or 4 (rows and
+    /// columns only; faster, slightly less accurate).
+    #[arg(long, default_value_t = 8)]
+    pub fine_paths: usize,
 }
 
 pub fn run() -> Result<ExitCode> {
@@ -259,6 +263,7 @@ fn pair_to_disparity(
     let r = load_grey(right)?;
     let cfg = SgmConfig {
         max_disparity: pair.max_disparity,
+        fine_paths: pair.fine_paths,
         ..SgmConfig::default()
     };
     if pair.rectified {
@@ -285,6 +290,7 @@ fn cycle(pair: &Pair, model: &Path, overlay: Option<&Path>, json: bool) -> Resul
     let camera = camera(pair.intrinsics.as_deref())?;
     let sgm = SgmConfig {
         max_disparity: pair.max_disparity,
+        fine_paths: pair.fine_paths,
         ..SgmConfig::default()
     };
     let mut p = Pipeline::new(Some(net), Planner::Network, camera, sgm)?;

@@ -29,6 +29,13 @@ fn disparity_of_a_rectified_scene() {
     let Some(scene) = deepfly_core::shared::locate("stereo/motorcycle_640x368") else {
         return;
     };
+    // With eight paths (the default) and with four at full size.
+    for paths in ["8", "4"] {
+        disparity_of(&scene, paths);
+    }
+}
+
+fn disparity_of(scene: &std::path::Path, paths: &str) {
     let dir = tempfile::tempdir().unwrap();
     let (map, raw) = (dir.path().join("map.png"), dir.path().join("d.pfm"));
     let (l, r) = (scene.join("left.png"), scene.join("right.png"));
@@ -42,6 +49,8 @@ fn disparity_of_a_rectified_scene() {
         raw.to_str().unwrap(),
         "--rectified",
         "--json",
+        "--fine-paths",
+        paths,
     ]);
     assert!(o.status.success(), "{}", text(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -64,7 +73,7 @@ fn disparity_of_a_rectified_scene() {
     }
     assert!(
         (bad as f64) < 0.12 * n as f64,
-        "{bad} of {n} off by more than 2 px"
+        "{paths} paths: {bad} of {n} off by more than 2 px"
     );
 }
 
@@ -95,6 +104,17 @@ fn bad_inputs_are_named() {
         "--rectified",
     ]);
     fails_with(&o, "left image is 64x48, right image is 60x48");
+    let o = dfinfer(&[
+        "disparity",
+        a.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--rectified",
+        "--fine-paths",
+        "6",
+    ]);
+    fails_with(&o, "fine_paths must be 8 or 4, got 6");
     let o = dfinfer(&[
         "disparity",
         a.to_str().unwrap(),

@@ -188,6 +188,24 @@ fn bad_settings_are_named() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).contains("leg_lenght"), "{}", text(&o));
+    // A value the matcher refuses: named, before any flight.
+    std::fs::write(&cfg, "[stereo]\nfine_paths = 6\n").unwrap();
+    let o = dfinfer(&[
+        "fly",
+        "--source",
+        "sim:open",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("[stereo]") && text(&o).contains("fine_paths must be 8 or 4"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out.exists(), "a flight began");
     let o = dfinfer(&[
         "fly",
         "--source",

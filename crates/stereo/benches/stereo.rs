@@ -7,7 +7,7 @@
 
 use deepfly_core::disparity::read_pfm;
 use deepfly_stereo::eval::{Scene, Scores, scenes_in, score};
-use deepfly_stereo::{Matcher, SgmConfig, Timings};
+use deepfly_stereo::{Matcher, SgmConfig, StereoOutput, Timings};
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::Path;
@@ -29,6 +29,9 @@ struct Row {
     /// With the slanted-plane refinement (`refine = true`).
     refined: Scores,
     refined_ms: f64,
+    /// With four paths at the full-size level (`fine_paths = 4`).
+    four_paths: Scores,
+    four_paths_ms: f64,
     deepfly_stages_ms: Timings,
     opencv: Option<Scores>,
     opencv_filled: Option<Scores>,
@@ -118,46 +121,52 @@ fn main() {
             cfg = serde_json::from_value(v).unwrap();
         }
         let peer_before = run_peer(scene);
-        // One matcher per scene, as a flight loop keeps one: a warm-up call, then timed runs.
-        let mut matcher = Matcher::new(cfg).unwrap();
-        let first_ms = matcher
+        // One matcher per setting, as a flight loop keeps one: a warm-up call, then timed
+        // runs. The default beside the options (the refinement stage, so that it can earn its
+        // place; four paths at full size), run by turns so that all see the same load on this
+        // shared machine. Two groups of runs, the faster of their medians: the same statistic
+        // as the peer's (the faster of its medians before and after ours).
+        let settings = [
+            cfg,
+            SgmConfig {
+                refine: true,
+                ..cfg
+            },
+            SgmConfig {
+                fine_paths: 4,
+                ..cfg
+            },
+        ];
+        let mut matchers: Vec<Matcher> =
+            settings.iter().map(|c| Matcher::new(*c).unwrap()).collect();
+        let first_ms = matchers[0]
             .run(&scene.left, &scene.right)
             .unwrap()
             .timings
             .total_ms;
-        // Two groups of runs, the faster of their medians: the same statistic as the peer's
-        // (the faster of its medians before and after ours), so the ratio compares like with
-        // like on this shared machine.
-        let mut medians = Vec::new();
-        let mut last = None;
-        for _ in 0..2 {
-            let mut times = Vec::new();
-            for _ in 0..runs {
-                let o = matcher.run(&scene.left, &scene.right).unwrap();
-                times.push(o.timings.total_ms);
-                last = Some(o);
-            }
-            medians.push(median(times));
+        for m in &mut matchers[1..] {
+            m.run(&scene.left, &scene.right).unwrap();
         }
-        let o = last.unwrap();
+        let mut best = [f64::MAX; 3];
+        let mut last: Vec<Option<StereoOutput>> = vec![None, None, None];
+        for _ in 0..2 {
+            let mut times: [Vec<f64>; 3] = Default::default();
+            for _ in 0..runs {
+                for (i, m) in matchers.iter_mut().enumerate() {
+                    let o = m.run(&scene.left, &scene.right).unwrap();
+                    times[i].push(o.timings.total_ms);
+                    last[i] = Some(o);
+                }
+            }
+            for (b, t) in best.iter_mut().zip(times) {
+                *b = b.min(median(t));
+            }
+        }
+        let [o, ro, fo] = [0, 1, 2].map(|i| last[i].take().unwrap());
         if let Some(v) = faster(peer_before, run_peer(scene)) {
             peer.insert(scene.name.clone(), v);
         }
-        // The optional refinement stage, measured beside the default so it can earn its place.
-        let mut refined = Matcher::new(SgmConfig {
-            refine: true,
-            ..cfg
-        })
-        .unwrap();
-        refined.run(&scene.left, &scene.right).unwrap();
-        let mut rtimes = Vec::new();
-        let mut rlast = None;
-        for _ in 0..runs {
-            let o = refined.run(&scene.left, &scene.right).unwrap();
-            rtimes.push(o.timings.total_ms);
-            rlast = Some(o);
-        }
-        let ro = rlast.unwrap();
+        let scored = |o: &StereoOutput| score(&o.disparity.data, &scene.gt, &scene.mask);
         let p = peer.get(&scene.name);
         let peer_score = |suffix: &str| {
             p.and_then(|_| read_pfm(&peer_dir.join(format!("{}{suffix}.pfm", scene.name))).ok())
@@ -167,11 +176,13 @@ fn main() {
             scene: scene.name.clone(),
             size: format!("{}x{}", scene.left.width(), scene.left.height()),
             disparities: cfg.max_disparity,
-            deepfly: score(&o.disparity.data, &scene.gt, &scene.mask),
-            deepfly_ms: medians.iter().copied().fold(f64::MAX, f64::min),
+            deepfly: scored(&o),
+            deepfly_ms: best[0],
             deepfly_first_call_ms: first_ms,
-            refined: score(&ro.disparity.data, &scene.gt, &scene.mask),
-            refined_ms: median(rtimes),
+            refined: scored(&ro),
+            refined_ms: best[1],
+            four_paths: scored(&fo),
+            four_paths_ms: best[2],
             deepfly_stages_ms: o.timings,
             opencv: peer_score(""),
             opencv_filled: peer_score("_filled"),
@@ -188,14 +199,15 @@ fn main() {
     let mut md = String::from(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are the faster of two medians of kept-matcher runs, for both sides; the ratio is deepfly / OpenCV (default threads). \
-         +refine = the optional slanted-plane stage.\n\n\
-         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | OpenCV ms | 1-thread ms | ratio |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+         Times are the faster of two medians of kept-matcher runs (deepfly's settings by turns), for both sides; the ratio is deepfly / OpenCV (default threads). \
+         +refine = the optional slanted-plane stage; 4 paths = `fine_paths = 4` (full-size level of the pyramid; \
+         scenes under 64 disparities run one level and are unchanged).\n\n\
+         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | 1-thread ms | ratio |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in &rows {
         md.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {} | {} | {} | {:.1} | {:.1} | {} | {} | {} |\n",
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {} |\n",
             r.scene,
             r.size,
             r.disparities,
@@ -204,23 +216,26 @@ fn main() {
             r.deepfly.mae,
             r.deepfly.density,
             r.refined.bad2,
+            r.four_paths.bad2,
             fmt(r.opencv.map(|s| s.bad2)),
             fmt(r.opencv_filled.map(|s| s.bad2)),
             fmt(r.opencv.map(|s| s.density)),
             r.deepfly_ms,
             r.refined_ms,
+            r.four_paths_ms,
             fmt(r.opencv_ms),
             fmt(r.opencv_1thread_ms),
             fmt(r.opencv_ms.map(|o| r.deepfly_ms / o)),
         ));
     }
     md.push_str(&format!(
-        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | {} | | | | | |\n\n",
+        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | {} | {} | | | | | | |\n\n",
         fmt(avg(&|r| Some(r.deepfly.bad1))),
         fmt(avg(&|r| Some(r.deepfly.bad2))),
         fmt(avg(&|r| Some(r.deepfly.mae))),
         fmt(avg(&|r| Some(r.deepfly.density))),
         fmt(avg(&|r| Some(r.refined.bad2))),
+        fmt(avg(&|r| Some(r.four_paths.bad2))),
         fmt(avg(&|r| r.opencv.map(|s| s.bad2))),
         fmt(avg(&|r| r.opencv_filled.map(|s| s.bad2))),
         fmt(avg(&|r| r.opencv.map(|s| s.density))),

@@ -1,5 +1,6 @@
 //! Times dense matching on one scene (default motorcycle_640x368) with a kept Matcher, for
-//! optimisation work: `cargo run --release -p deepfly-stereo --example stages [SCENE_DIR] [RUNS]`.
+//! optimisation work: `cargo run --release -p deepfly-stereo --example stages [SCENE_DIR] [RUNS]
+//! [JSON overrides of SgmConfig]` (`-` for the default scene).
 //! Prints, per stage, the fastest and the median of the runs (this machine is shared and noisy:
 //! the fastest run is the one least disturbed).
 use deepfly_stereo::eval::Scene;
@@ -8,20 +9,33 @@ use std::path::PathBuf;
 
 fn main() {
     let mut args = std::env::args().skip(1);
-    let dir = args.next().map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/stereo/motorcycle_640x368")
-    });
+    let dir = args
+        .next()
+        .filter(|d| d != "-")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("../../../shared/stereo/motorcycle_640x368")
+        });
     let runs: usize = args
         .next()
         .and_then(|v| v.parse().ok())
         .unwrap_or(30)
         .max(1);
+    let overrides: serde_json::Map<String, serde_json::Value> = args
+        .next()
+        .map(|j| serde_json::from_str(&j).expect("a JSON object of SgmConfig fields"))
+        .unwrap_or_default();
     let scene = Scene::load(&dir).unwrap();
-    let mut m = Matcher::new(SgmConfig {
+    let mut cfg = serde_json::to_value(SgmConfig {
         max_disparity: scene.disparities(),
         ..SgmConfig::default()
     })
     .unwrap();
+    for (k, v) in overrides {
+        cfg[k] = v;
+    }
+    let mut m = Matcher::new(serde_json::from_value(cfg).expect("SgmConfig fields")).unwrap();
     let t: Vec<Timings> = (0..runs)
         .map(|_| m.run(&scene.left, &scene.right).unwrap().timings)
         .collect();

@@ -216,6 +216,14 @@ fn window_start(shift: i32) -> usize {
     (MID as i32 + s - 1) as usize
 }
 
+/// `out = a + b` over the band, widened to u16 (the horizontal and vertical paths only).
+#[inline(always)]
+fn sum2(a: &[u8; STATE], b: &[u8; STATE], out: &mut [u16]) {
+    for k in 0..K {
+        out[k] = a[MID + k] as u16 + b[MID + k] as u16;
+    }
+}
+
 /// `out = a + b + c + d` over the band, widened to u16.
 #[inline(always)]
 fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out: &mut [u16]) {
@@ -230,7 +238,8 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
 /// vertical steps of the next pixels while the horizontal path waits on its chain (each step
 /// needs the minimum of the one before); the three vertical results are summed from registers.
 /// Each pixel's costs are loaded once, and the row's bounds are checked once up front. On
-/// the first row (`first`) every path starts at its costs: L = C.
+/// the first row (`first`) every path starts at its costs: L = C. Without `DIAG` the
+/// diagonal steps are skipped and the sum holds the horizontal and vertical paths only.
 ///
 /// The horizontal path keeps the previous pixel's costs in a register: reloading them from
 /// memory right after storing them, one byte off, would stall on every pixel (the store
@@ -239,7 +248,7 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn row_avx2(
+unsafe fn row_avx2<const DIAG: bool>(
     first: bool,
     forward: bool,
     crow: &[[u8; K]],
@@ -357,16 +366,20 @@ unsafe fn row_avx2(
                     *pam.get_unchecked(x - 1),
                 )
             };
-            let va = step(
-                c,
-                ox,
-                qa,
-                oa,
-                ma,
-                p2(gx, *gp.get_unchecked(x.saturating_sub(1))),
-                ca.get_unchecked_mut(x).as_mut_ptr(),
-                cam.get_unchecked_mut(x),
-            );
+            let va = if DIAG {
+                step(
+                    c,
+                    ox,
+                    qa,
+                    oa,
+                    ma,
+                    p2(gx, *gp.get_unchecked(x.saturating_sub(1))),
+                    ca.get_unchecked_mut(x).as_mut_ptr(),
+                    cam.get_unchecked_mut(x),
+                )
+            } else {
+                _mm256_setzero_si256()
+            };
             let (qb, ob, mb) = if x + 1 == w {
                 (empty.as_ptr(), ox, 0)
             } else {
@@ -376,16 +389,20 @@ unsafe fn row_avx2(
                     *pbm.get_unchecked(x + 1),
                 )
             };
-            let vb = step(
-                c,
-                ox,
-                qb,
-                ob,
-                mb,
-                p2(gx, *gp.get_unchecked((x + 1).min(w - 1))),
-                cb.get_unchecked_mut(x).as_mut_ptr(),
-                cbm.get_unchecked_mut(x),
-            );
+            let vb = if DIAG {
+                step(
+                    c,
+                    ox,
+                    qb,
+                    ob,
+                    mb,
+                    p2(gx, *gp.get_unchecked((x + 1).min(w - 1))),
+                    cb.get_unchecked_mut(x).as_mut_ptr(),
+                    cbm.get_unchecked_mut(x),
+                )
+            } else {
+                _mm256_setzero_si256()
+            };
             // Horizontal, from the previous pixel in scan order.
             let v = if xs == 0 {
                 c
@@ -410,7 +427,7 @@ unsafe fn row_avx2(
             };
             prev_min = hmin(v);
             prev = v;
-            // Sum of the four paths, widened to u16.
+            // Sum of the four paths (two without `DIAG`), widened to u16.
             let wide = |v: __m256i, h: usize| {
                 _mm256_cvtepu8_epi16(if h == 0 {
                     _mm256_castsi256_si128(v)
@@ -419,10 +436,12 @@ unsafe fn row_avx2(
                 })
             };
             for h in 0..2 {
-                let sum = _mm256_add_epi16(
-                    _mm256_add_epi16(wide(v, h), wide(vv, h)),
-                    _mm256_add_epi16(wide(va, h), wide(vb, h)),
-                );
+                let hv = _mm256_add_epi16(wide(v, h), wide(vv, h));
+                let sum = if DIAG {
+                    _mm256_add_epi16(hv, _mm256_add_epi16(wide(va, h), wide(vb, h)))
+                } else {
+                    hv
+                };
                 _mm256_storeu_si256(orow.as_mut_ptr().add(x * K + 16 * h) as *mut __m256i, sum);
             }
         }
@@ -446,9 +465,12 @@ pub struct PassInput<'a> {
     pub guide: &'a [u8],
     pub dims: Dims,
     pub pen: Penalties,
+    /// All eight paths (Hirschmüller 2008); false: the horizontal and vertical four only
+    /// (`SgmConfig::fine_paths`).
+    pub diagonals: bool,
 }
 
-/// The running state of one pass (4 paths), advanced one row at a time in scan order so that
+/// The running state of one pass (4 paths, or 2 without diagonals), advanced one row at a time in scan order so that
 /// a caller can decide per row where its sums go (see [`aggregate_wta`]).
 #[derive(Clone)]
 pub struct PassState {
@@ -534,6 +556,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
         guide,
         dims,
         pen,
+        diagonals,
     } = *input;
     let Dims { w, h, .. } = dims;
     let (forward, avx2, ys) = (st.forward, st.avx2, st.next);
@@ -556,9 +579,14 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
     let orow = &mut out[..w * K];
     #[cfg(target_arch = "x86_64")]
     if avx2 {
+        let row = if diagonals {
+            row_avx2::<true>
+        } else {
+            row_avx2::<false>
+        };
         // SAFETY: only with AVX2, which the CPU reports.
         unsafe {
-            row_avx2(
+            row(
                 ys == 0,
                 forward,
                 crow,
@@ -579,6 +607,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
             // Every path starts here: L = C.
             for x in 0..w {
                 for st in [&mut cv[x], &mut ca[x], &mut cb[x]] {
+                    // (The diagonal states are written without `diagonals` too: unused.)
                     st[MID..MID + K].copy_from_slice(&crow[x]);
                 }
                 let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
@@ -597,6 +626,9 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
                     p2_of(g[x], gp[x]),
                     &mut cv[x],
                 );
+                if !diagonals {
+                    continue;
+                }
                 let (pa_x, pam, sa) = if x == 0 {
                     (&empty, 0, 0)
                 } else {
@@ -642,13 +674,12 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
                 (hz[xp], prev_min, o[x] as i32 - o[xp] as i32)
             };
             prev_min = step(&crow[x], &before, s, pm, p1, p2_of(g[x], g[xp]), &mut hz[x]);
-            sum4(
-                &hz[x],
-                &cv[x],
-                &ca[x],
-                &cb[x],
-                &mut orow[x * K..(x + 1) * K],
-            );
+            let o = &mut orow[x * K..(x + 1) * K];
+            if diagonals {
+                sum4(&hz[x], &cv[x], &ca[x], &cb[x], o);
+            } else {
+                sum2(&hz[x], &cv[x], o);
+            }
         }
     }
     std::mem::swap(pv, cv);
@@ -1389,7 +1420,13 @@ mod tests {
     fn the_avx2_pass_equals_the_portable_one() {
         // Whole passes (the AVX2 vertical/diagonal steps, the register-kept horizontal path
         // and its shuffles) over a random volume with offsets that jump by 0, ±1, ±2, more, and
-        // beyond a band (no overlap).
+        // beyond a band (no overlap); with all eight paths and with four.
+        for diagonals in [true, false] {
+            avx2_pass_equals_the_portable_one(diagonals);
+        }
+    }
+
+    fn avx2_pass_equals_the_portable_one(diagonals: bool) {
         let (w, h) = (37, 9);
         let mut seed = 9u64;
         let (cost, guide) = random_volume(w, h, &mut seed);
@@ -1413,6 +1450,7 @@ mod tests {
             guide: &guide,
             dims,
             pen,
+            diagonals,
         };
         let mut sums = Vec::new();
         for forward in [true, false] {
@@ -1436,6 +1474,92 @@ mod tests {
         assert!(same(&want.margin, &got.margin));
         assert!(same(&want.right, &got.right));
         assert!(got.left.iter().filter(|v| !v.is_nan()).count() > w * h / 4);
+    }
+
+    #[test]
+    fn four_paths_are_the_row_and_column_recurrences() {
+        // Without diagonals a pass is Hirschmüller's recurrence along the row and the column
+        // only, written out here on plain disparities (every band at 0): L(p, d) = C(p, d) +
+        // min(L(q, d), L(q, d ± 1) + P1, min L(q) + P2(p, q)) − min L(q), q the previous pixel
+        // on the path, L = C where a path starts; the pass's sum is L_row + L_column.
+        let (w, h) = (29, 7);
+        let mut seed = 17u64;
+        let (cost, guide) = random_volume(w, h, &mut seed);
+        let off = vec![0u16; w * h];
+        let pen = Penalties {
+            p1: 10,
+            p2: 120,
+            p2_gamma: 16,
+        };
+        let dims = Dims { w, h, d: K };
+        let input = PassInput {
+            cost: &cost,
+            off: &off,
+            guide: &guide,
+            dims,
+            pen,
+            diagonals: false,
+        };
+        let c = |x: usize, y: usize| -> [i32; K] {
+            std::array::from_fn(|d| cost[(y * w + x) * K + d] as i32)
+        };
+        let step = |q: &[i32; K], x: usize, y: usize, gq: u8| -> [i32; K] {
+            let m = *q.iter().min().unwrap();
+            let p2 = pen.p2_between(guide[y * w + x], gq) as i32;
+            let cp = c(x, y);
+            std::array::from_fn(|d| {
+                let mut best = q[d].min(m + p2);
+                if d > 0 {
+                    best = best.min(q[d - 1] + pen.p1 as i32);
+                }
+                if d + 1 < K {
+                    best = best.min(q[d + 1] + pen.p1 as i32);
+                }
+                cp[d] + best - m
+            })
+        };
+        let mut checked = 0;
+        for forward in [true, false] {
+            let mut want = vec![0u16; w * h * K];
+            let mut column: Vec<[i32; K]> = vec![[0; K]; w];
+            for ys in 0..h {
+                let y = if forward { ys } else { h - 1 - ys };
+                let yq = if forward { y.wrapping_sub(1) } else { y + 1 };
+                let mut row = [0i32; K];
+                for xs in 0..w {
+                    let x = if forward { xs } else { w - 1 - xs };
+                    let xq = if forward { x.wrapping_sub(1) } else { x + 1 };
+                    column[x] = if ys == 0 {
+                        c(x, y)
+                    } else {
+                        step(&column[x], x, y, guide[yq * w + x])
+                    };
+                    row = if xs == 0 {
+                        c(x, y)
+                    } else {
+                        step(&row, x, y, guide[y * w + xq])
+                    };
+                    for d in 0..K {
+                        want[(y * w + x) * K + d] = (row[d] + column[x][d]) as u16;
+                    }
+                }
+            }
+            for avx2 in [false, true] {
+                #[cfg(target_arch = "x86_64")]
+                let avx2 = avx2 && std::arch::is_x86_feature_detected!("avx2");
+                #[cfg(not(target_arch = "x86_64"))]
+                let avx2 = avx2 && false;
+                let mut got = vec![0u16; w * h * K];
+                let mut st = PassState::with_kernels(w, pen, forward, avx2);
+                for _ in 0..h {
+                    let y = st.next_row(h);
+                    st.row(&input, &mut got[y * w * K..(y + 1) * w * K]);
+                }
+                assert_eq!(got, want, "forward {forward}, AVX2 {avx2}");
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 4);
     }
 
     #[test]
@@ -1498,6 +1622,7 @@ mod tests {
             guide: &guide,
             dims,
             pen,
+            diagonals: true,
         };
         let (mut vol, mut got) = (Vec::new(), crate::post::Wta::default());
         aggregate_wta(&input, 0.05, &mut vol, &mut got);

@@ -59,9 +59,14 @@ pub struct SgmConfig {
     /// Superpixel side for the refinement, pixels.
     pub segment_px: u32,
     /// Coarse to fine (module `band`): match at half resolution, then at full resolution
-    /// over a band of 16 disparities around the coarse estimate. Used when the range has at
+    /// over a band of 32 disparities around the coarse estimate. Used when the range has at
     /// least 32 disparities and the image is at least 64 pixels on each side.
     pub pyramid: bool,
+    /// Paths of the full-size level of `pyramid`: 8 (Hirschmüller's eight, as every other
+    /// level and single-level matching use) or 4 (horizontal and vertical only: the coarse
+    /// level's 8 paths have already placed the band; on the shared scenes bad-2 2.661 %
+    /// against 2.643 %, and the full-size aggregation about a quarter faster).
+    pub fine_paths: usize,
 }
 
 impl Default for SgmConfig {
@@ -81,6 +86,7 @@ impl Default for SgmConfig {
             refine: false,
             segment_px: 16,
             pyramid: true,
+            fine_paths: 8,
         }
     }
 }
@@ -250,6 +256,12 @@ fn check_config(cfg: &SgmConfig) -> Result<(), StereoError> {
             cfg.wm_sigma
         )));
     }
+    if cfg.fine_paths != 8 && cfg.fine_paths != 4 {
+        return Err(StereoError::Config(format!(
+            "fine_paths must be 8 or 4, got {}",
+            cfg.fine_paths
+        )));
+    }
     if cfg.p1 == 0 || cfg.p2 < cfg.p1 || cfg.p2 > sgm::MAX_P2 {
         return Err(StereoError::Config(format!(
             "need 0 < p1 <= p2 <= 190 (path costs are u8), got p1 {} p2 {}",
@@ -363,6 +375,7 @@ impl Matcher {
                         max_disparity: dc.div_ceil(2),
                         speckle_size: cfg.speckle_size / 4,
                         pyramid: false,
+                        fine_paths: 8,
                         refine: false,
                         ..cfg
                     })
@@ -401,6 +414,8 @@ impl Matcher {
                 guide: left.as_raw(),
                 dims,
                 pen,
+                // Four paths only at the full-size level of the pyramid.
+                diagonals: !banded || cfg.fine_paths == 8,
             };
             band::aggregate_wta_with(
                 &input,

@@ -47,8 +47,8 @@ fn image(f: impl Fn(f32, f32) -> f32) -> GrayImage {
 }
 
 /// Both matchers: full range (32 disparities) and coarse to fine (64, the smallest range that
-/// takes the banded path).
-fn configs() -> [SgmConfig; 2] {
+/// takes the banded path), the latter also with four paths at full size.
+fn configs() -> [SgmConfig; 3] {
     [
         SgmConfig {
             max_disparity: 32,
@@ -57,6 +57,12 @@ fn configs() -> [SgmConfig; 2] {
         SgmConfig {
             max_disparity: 64,
             pyramid: true,
+            ..SgmConfig::default()
+        },
+        SgmConfig {
+            max_disparity: 64,
+            pyramid: true,
+            fine_paths: 4,
             ..SgmConfig::default()
         },
     ]
@@ -236,6 +242,14 @@ fn bad_inputs_give_typed_errors() {
         match_rectified(&img, &img, &bad),
         Err(StereoError::Config(_))
     ));
+    let bad = SgmConfig {
+        fine_paths: 6,
+        ..configs()[1]
+    };
+    match match_rectified(&img, &img, &bad) {
+        Err(StereoError::Config(e)) => assert!(e.contains("fine_paths"), "{e}"),
+        other => panic!("fine_paths 6 accepted: {other:?}"),
+    }
     let dir = tempfile::tempdir().unwrap();
     let not_png = dir.path().join("x.png");
     std::fs::write(&not_png, b"this is not an image").unwrap();
