@@ -470,8 +470,9 @@ pub struct PassInput<'a> {
     pub diagonals: bool,
 }
 
-/// The running state of one pass (4 paths, or 2 without diagonals), advanced one row at a time in scan order so that
-/// a caller can decide per row where its sums go (see [`aggregate_wta`]).
+/// The running state of one pass (4 paths, or 2 without diagonals), advanced one row at a
+/// time in scan order so that a caller can decide per row where its sums go (see
+/// [`aggregate_wta`]).
 #[derive(Clone)]
 pub struct PassState {
     forward: bool,
@@ -536,8 +537,8 @@ impl PassState {
         }
     }
 
-    /// Computes the next row in scan order and writes the sum of its four paths to `out`
-    /// (`[x][K]`, u16).
+    /// Computes the next row in scan order and writes the sum of its four paths (two without
+    /// diagonals) to `out` (`[x][K]`, u16).
     pub fn row(&mut self, input: &PassInput, out: &mut [u16]) {
         pass_row(self, input, out)
     }
