@@ -3,9 +3,10 @@
 //! 1. One cycle (rectify + stereo + normalise + network + decode) on simulated 640x368
 //!    manoeuvres in six environments, with the shipped model (models/demo.safetensors); stage
 //!    medians over BENCH_RUNS passes (default 3) over the pairs. Target: ≤ 50 ms median on
-//!    this 2-core machine. The same with four paths at full size (`fine_paths = 4`), by turns. The paper's full-size network is timed by deepfly-train's `model`
-//!    bench (lean runtime against PyTorch); its number from target/bench/model.json is added
-//!    here when that file exists.
+//!    this 2-core machine. The same with four paths at full size (`fine_paths = 4`), by
+//!    turns. The paper's full-size network is timed by deepfly-train's `model` bench (lean
+//!    runtime against PyTorch); its number from target/bench/model.json is added here when
+//!    that file exists.
 //! 2. Peak resident memory of `dfinfer fly` (release) over simulated flights. Target: ≤ 200 MB.
 //!
 //! Writes target/bench/cycle.json and target/bench/cycle.md.

@@ -65,7 +65,7 @@ pub struct SgmConfig {
     /// Paths of the full-size level of `pyramid`: 8 (Hirschmüller's eight, as every other
     /// level and single-level matching use) or 4 (horizontal and vertical only: the coarse
     /// level's 8 paths have already placed the band; on the shared scenes bad-2 2.661 %
-    /// against 2.643 %, and the full-size aggregation about a quarter faster).
+    /// against 2.643 %, and the full-size aggregation about a third faster).
     pub fine_paths: usize,
 }
 
