@@ -112,13 +112,7 @@ fn main() {
         };
         // Parameter studies: BENCH_SGM='{"p2_gamma": 16}' overrides defaults.
         if let Ok(j) = std::env::var("BENCH_SGM") {
-            let mut v = serde_json::to_value(cfg).unwrap();
-            for (k, x) in
-                serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&j).unwrap()
-            {
-                v[k] = x;
-            }
-            cfg = serde_json::from_value(v).unwrap();
+            cfg = cfg.with_overrides(&j).expect("BENCH_SGM");
         }
         let peer_before = run_peer(scene);
         // One matcher per setting, as a flight loop keeps one: a warm-up call, then timed

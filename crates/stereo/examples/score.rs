@@ -8,22 +8,16 @@ use std::path::Path;
 
 fn main() {
     let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/stereo");
-    let overrides: serde_json::Map<String, serde_json::Value> = std::env::args()
-        .nth(1)
-        .map(|j| serde_json::from_str(&j).expect("a JSON object of SgmConfig fields"))
-        .unwrap_or_default();
+    let overrides = std::env::args().nth(1).unwrap_or_else(|| "{}".into());
     let (mut sum2, mut n) = (0.0, 0.0);
     for dir in scenes_in(&shared) {
         let scene = Scene::load(&dir).unwrap();
-        let mut v = serde_json::to_value(SgmConfig {
+        let cfg = SgmConfig {
             max_disparity: scene.disparities(),
             ..SgmConfig::default()
-        })
-        .unwrap();
-        for (k, x) in &overrides {
-            v[k] = x.clone();
         }
-        let cfg: SgmConfig = serde_json::from_value(v).unwrap();
+        .with_overrides(&overrides)
+        .unwrap();
         let mut m = Matcher::new(cfg).unwrap();
         let mut times = Vec::new();
         let mut last = None;

@@ -22,20 +22,15 @@ fn main() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(30)
         .max(1);
-    let overrides: serde_json::Map<String, serde_json::Value> = args
-        .next()
-        .map(|j| serde_json::from_str(&j).expect("a JSON object of SgmConfig fields"))
-        .unwrap_or_default();
+    let overrides = args.next().unwrap_or_else(|| "{}".into());
     let scene = Scene::load(&dir).unwrap();
-    let mut cfg = serde_json::to_value(SgmConfig {
+    let cfg = SgmConfig {
         max_disparity: scene.disparities(),
         ..SgmConfig::default()
-    })
-    .unwrap();
-    for (k, v) in overrides {
-        cfg[k] = v;
     }
-    let mut m = Matcher::new(serde_json::from_value(cfg).expect("SgmConfig fields")).unwrap();
+    .with_overrides(&overrides)
+    .unwrap();
+    let mut m = Matcher::new(cfg).unwrap();
     let t: Vec<Timings> = (0..runs)
         .map(|_| m.run(&scene.left, &scene.right).unwrap().timings)
         .collect();

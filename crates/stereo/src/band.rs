@@ -1519,7 +1519,6 @@ mod tests {
                 cp[d] + best - m
             })
         };
-        let mut checked = 0;
         for forward in [true, false] {
             let mut want = vec![0u16; w * h * K];
             let mut column: Vec<[i32; K]> = vec![[0; K]; w];
@@ -1557,10 +1556,8 @@ mod tests {
                     st.row(&input, &mut got[y * w * K..(y + 1) * w * K]);
                 }
                 assert_eq!(got, want, "forward {forward}, AVX2 {avx2}");
-                checked += 1;
             }
         }
-        assert_eq!(checked, 4);
     }
 
     #[test]

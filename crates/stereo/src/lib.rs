@@ -69,6 +69,24 @@ pub struct SgmConfig {
     pub fine_paths: usize,
 }
 
+impl SgmConfig {
+    /// This config with the fields of a JSON object replaced (`{"p2": 100, "fine_paths": 4}`:
+    /// parameter studies in the examples and the bench). Unknown fields, values of the wrong
+    /// type and refused values are errors naming them.
+    pub fn with_overrides(&self, json: &str) -> Result<SgmConfig, StereoError> {
+        let bad = |e: serde_json::Error| StereoError::Config(format!("overrides {json}: {e}"));
+        let fields: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_str(json).map_err(bad)?;
+        let mut v = serde_json::to_value(self).map_err(bad)?;
+        for (k, x) in fields {
+            v[k] = x;
+        }
+        let cfg: SgmConfig = serde_json::from_value(v).map_err(bad)?;
+        check_config(&cfg)?;
+        Ok(cfg)
+    }
+}
+
 impl Default for SgmConfig {
     fn default() -> Self {
         Self {

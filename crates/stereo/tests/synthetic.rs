@@ -284,3 +284,34 @@ fn odd_sizes_through_the_band_paths() {
         assert!((c - d).abs() < 0.5, "{w}x{h} D {dmax}: centre {c}");
     }
 }
+
+/// JSON overrides (the examples' and the bench's parameter studies): the named fields change,
+/// every other field keeps its value; unknown fields, wrong types, refused values and
+/// malformed JSON are errors that name the problem.
+#[test]
+fn overrides_replace_only_the_named_fields() {
+    let base = SgmConfig {
+        max_disparity: 96,
+        ..SgmConfig::default()
+    };
+    let cfg = base
+        .with_overrides(r#"{"p2": 100, "fine_paths": 4}"#)
+        .unwrap();
+    assert_eq!(
+        cfg,
+        SgmConfig {
+            p2: 100,
+            fine_paths: 4,
+            ..base
+        }
+    );
+    assert_eq!(base.with_overrides("{}").unwrap(), base);
+    let err = |json: &str| match base.with_overrides(json) {
+        Err(StereoError::Config(e)) => e,
+        other => panic!("{json} accepted: {other:?}"),
+    };
+    assert!(err(r#"{"p3": 1}"#).contains("p3"));
+    assert!(err(r#"{"p2": "high"}"#).contains("invalid type"));
+    assert!(err(r#"{"fine_paths": 5}"#).contains("fine_paths must be 8 or 4"));
+    assert!(err("[1, 2]").contains("overrides [1, 2]"));
+}
