@@ -18,7 +18,6 @@ use crate::sgm::{Dims, Penalties};
 use image::GrayImage;
 use multiversion::multiversion;
 use rayon::prelude::*;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// Disparities per band.
 pub const K: usize = 32;
@@ -701,73 +700,14 @@ pub fn pass(input: &PassInput, forward: bool, out: &mut [u16]) {
     }
 }
 
-/// Rows of the sum volume shared by the two pass threads of [`aggregate_wta`]: each row is
-/// written by one thread, published through that thread's progress counter, and only then
-/// read by the other.
-struct SharedRows {
-    ptr: *mut u16,
-    len: usize,
-    row: usize,
-}
-
-// SAFETY: access goes through `row_mut`/`row`, whose callers keep writers and readers of a
-// row apart in time (release/acquire on the progress counters).
-unsafe impl Sync for SharedRows {}
-
-impl SharedRows {
-    /// # Safety
-    /// No other thread may access row `y` while the returned slice lives.
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn row_mut(&self, y: usize) -> &mut [u16] {
-        assert!((y + 1) * self.row <= self.len);
-        // SAFETY: in bounds (checked); exclusive by the caller's contract.
-        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(y * self.row), self.row) }
-    }
-
-    /// # Safety
-    /// Row `y` must have been written and published, and no thread may write it any more.
-    unsafe fn row(&self, y: usize) -> &[u16] {
-        assert!((y + 1) * self.row <= self.len);
-        // SAFETY: in bounds (checked); no writer by the caller's contract.
-        unsafe { std::slice::from_raw_parts(self.ptr.add(y * self.row), self.row) }
-    }
-}
-
-/// Waits until `ready()` holds: spins briefly, then yields (the other pass thread is
-/// normally a few rows away). Panics if the other thread has failed (`failed`), which would
-/// otherwise leave this one waiting for ever.
-fn wait_for(ready: impl Fn() -> bool, failed: &AtomicBool) {
-    let mut spins = 0u32;
-    while !ready() {
-        assert!(
-            !failed.load(Ordering::Acquire),
-            "the other aggregation pass failed"
-        );
-        if spins < 1000 {
-            std::hint::spin_loop();
-            spins += 1;
-        } else {
-            std::thread::yield_now();
-        }
-    }
-}
-
-/// Raises `failed` if the thread holding it unwinds.
-struct FailFlag<'a>(&'a AtomicBool);
-
-impl Drop for FailFlag<'_> {
-    fn drop(&mut self) {
-        if std::thread::panicking() {
-            self.0.store(true, Ordering::Release);
-        }
-    }
-}
-
-/// Both passes and winner-take-all in one go, on two threads. The forward pass stores its
-/// sums for the top half of the image and the backward pass for the bottom half; each then
-/// continues into the other half, where the other pass has already been, and finishes every
-/// row there on the spot (its own sums are still in cache). Against two full sum volumes and a
-/// separate WTA this halves the memory traffic and needs one volume (`vol`) instead of two.
+/// Both passes and winner-take-all in one go, in two phases of two independent halves. The
+/// forward pass stores its sums for the top half of the image and the backward pass for the
+/// bottom half (phase 1); each then continues into the other half, where the other pass has
+/// already been, and finishes every row there on the spot (phase 2; its own sums are still in
+/// cache). Against two full sum volumes and a separate WTA this halves the memory traffic and
+/// needs one volume (`vol`) instead of two. Each phase is one `rayon::join`, so the two
+/// halves run at once when a thread is free and one after the other when the pool is busy
+/// (matching many pairs in parallel), with no waiting either way.
 pub fn aggregate_wta(
     input: &PassInput,
     uniqueness: f32,
@@ -787,7 +727,7 @@ pub fn aggregate_wta_with(
     out: &mut crate::post::Wta,
     states: &mut Option<Box<[PassState; 2]>>,
 ) {
-    let Dims { w, h, d: d_count } = input.dims;
+    let Dims { w, h, .. } = input.dims;
     let row = w * K;
     vol.resize(h * row, 0);
     let st = states.get_or_insert_with(|| {
@@ -803,67 +743,64 @@ pub fn aggregate_wta_with(
         v.resize(w * h, NONE);
     }
     let mid = h / 2;
-    let shared = SharedRows {
-        ptr: vol.as_mut_ptr(),
-        len: vol.len(),
-        row,
-    };
-    // Rows 0 .. top_done are stored by the forward pass; rows bottom_done .. h by the backward.
-    let top_done = AtomicUsize::new(0);
-    let bottom_done = AtomicUsize::new(h);
+    let (v_top, v_bottom) = vol.split_at_mut(mid * row);
     let (l_top, l_bottom) = out.left.split_at_mut(mid * w);
     let (r_top, r_bottom) = out.right.split_at_mut(mid * w);
     let (m_top, m_bottom) = out.margin.split_at_mut(mid * w);
-    let off = input.off;
-    let failed = AtomicBool::new(false);
-    let run = |st: &mut PassState, lo: &mut [f32], ro: &mut [f32], mo: &mut [f32]| {
-        let _flag = FailFlag(&failed);
-        let forward = st.forward;
-        let mut local = vec![0u16; row];
-        // The forward pass finishes the bottom half (outputs from row mid), the backward the top.
-        let first = if forward { mid } else { 0 };
-        for _ in 0..h {
-            let y = st.next_row(h);
-            let stores = if forward { y < mid } else { y >= mid };
-            if stores {
-                // SAFETY: only this thread writes rows on its side of `mid`, and the other
-                // reads a row only after it is published below.
-                st.row(input, unsafe { shared.row_mut(y) });
-                if forward {
-                    top_done.store(y + 1, Ordering::Release);
-                } else {
-                    bottom_done.store(y, Ordering::Release);
-                }
-                continue;
-            }
-            st.row(input, &mut local);
-            if forward {
-                wait_for(|| bottom_done.load(Ordering::Acquire) <= y, &failed);
-            } else {
-                wait_for(|| top_done.load(Ordering::Acquire) > y, &failed);
-            }
-            // SAFETY: row y was published by the other thread, which never writes it again.
-            let other = unsafe { shared.row(y) };
-            let r = (y - first) * w..(y - first + 1) * w;
-            wta_row(
-                &local,
-                other,
-                &off[y * w..(y + 1) * w],
-                d_count,
-                uniqueness,
-                &mut lo[r.clone()],
-                &mut ro[r.clone()],
-                &mut mo[r],
-            );
-        }
+    // Phase 1: rows 0 .. mid forward, h − 1 down to mid backward, sums stored.
+    rayon::join(
+        || store_rows(st_f, input, v_top, 0, mid),
+        || store_rows(st_b, input, v_bottom, mid, h - mid),
+    );
+    // Phase 2: each pass through the other half, adding the other's sums.
+    let finish = |st: &mut PassState, other: &[u16], base: usize, n, outs| {
+        finish_rows(st, input, uniqueness, (other, base), n, outs)
     };
-    // Two OS threads, not rayon tasks: each pass waits for the other, so both must run at
-    // once even when the pool is busy or has a single thread.
-    std::thread::scope(|s| {
-        let backward = s.spawn(|| run(st_b, l_top, r_top, m_top));
-        run(st_f, l_bottom, r_bottom, m_bottom);
-        backward.join().expect("the backward pass thread panicked");
-    });
+    rayon::join(
+        || finish(st_f, v_bottom, mid, h - mid, (l_bottom, r_bottom, m_bottom)),
+        || finish(st_b, v_top, 0, mid, (l_top, r_top, m_top)),
+    );
+}
+
+/// The next `n` rows of `st`'s pass, their sums into `vol`, which holds rows `base ..`.
+fn store_rows(st: &mut PassState, input: &PassInput, vol: &mut [u16], base: usize, n: usize) {
+    let Dims { w, h, .. } = input.dims;
+    let row = w * K;
+    for _ in 0..n {
+        let y = st.next_row(h) - base;
+        st.row(input, &mut vol[y * row..(y + 1) * row]);
+    }
+}
+
+/// The next `n` rows of `st`'s pass, each added to the other pass's sums for it (`other`,
+/// rows from `base`) and decided on the spot; the outputs `(left, right, margin)` hold the
+/// rows from `base` as well.
+fn finish_rows(
+    st: &mut PassState,
+    input: &PassInput,
+    uniqueness: f32,
+    (other, base): (&[u16], usize),
+    n: usize,
+    (lo, ro, mo): (&mut [f32], &mut [f32], &mut [f32]),
+) {
+    let Dims { w, h, d: d_count } = input.dims;
+    let row = w * K;
+    let mut local = vec![0u16; row];
+    for _ in 0..n {
+        let y = st.next_row(h);
+        st.row(input, &mut local);
+        let (r, o) = ((y - base) * w..(y - base + 1) * w, (y - base) * row);
+        wta_row(
+            &local,
+            &other[o..o + row],
+            &input.off[y * w..(y + 1) * w],
+            d_count,
+            uniqueness,
+            &mut lo[r.clone()],
+            &mut ro[r.clone()],
+            &mut mo[r],
+        );
+    }
 }
 
 /// Winner-take-all over the band sums, as [`crate::post::winner_take_all_into`]: sub-pixel
@@ -1465,16 +1402,27 @@ mod tests {
             assert_eq!(a, b);
             sums.push(a);
         }
-        // The fused two-thread version gives what separate passes and a separate WTA give.
+        // The fused version gives what separate passes and a separate WTA give, with its
+        // halves in parallel and on a pool of one thread (one after the other).
         let mut want = crate::post::Wta::default();
         winner_take_all_into(&sums[0], &sums[1], &off, dims, 0.05, &mut want);
-        let (mut vol, mut got) = (Vec::new(), crate::post::Wta::default());
-        aggregate_wta(&input, 0.05, &mut vol, &mut got);
-        let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
-        assert!(same(&want.left, &got.left));
-        assert!(same(&want.margin, &got.margin));
-        assert!(same(&want.right, &got.right));
-        assert!(got.left.iter().filter(|v| !v.is_nan()).count() > w * h / 4);
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        for pool in [None, Some(&one)] {
+            let (mut vol, mut got) = (Vec::new(), crate::post::Wta::default());
+            match pool {
+                Some(p) => p.install(|| aggregate_wta(&input, 0.05, &mut vol, &mut got)),
+                None => aggregate_wta(&input, 0.05, &mut vol, &mut got),
+            }
+            let same =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same(&want.left, &got.left));
+            assert!(same(&want.margin, &got.margin));
+            assert!(same(&want.right, &got.right));
+            assert!(got.left.iter().filter(|v| !v.is_nan()).count() > w * h / 4);
+        }
     }
 
     #[test]
