@@ -562,31 +562,39 @@ fn refine_motion(
     let mut lambda = 1e-3;
     let mut cur = residuals(&r, &t);
     let mut cur_cost = cost(&cur);
+    // JᵀJ and Jᵀr at the current point: a rejected step leaves the point, and so these, as
+    // they were, and only the damping changes (most iterations near convergence are
+    // rejected steps; recomputing took five residual passes each).
+    let mut normal_eq: Option<(nalgebra::Matrix5<f64>, nalgebra::Vector5<f64>)> = None;
     for _ in 0..200 {
-        // Forward-difference Jacobian, accumulated straight into JᵀJ and Jᵀr (5x5, 5).
-        let h = 1e-7;
-        let cols: Vec<Vec<f64>> = (0..5)
-            .map(|k| {
-                let mut p = [0.0; 5];
-                p[k] = h;
-                let (rk, tk) = model(&r, &t, &p);
-                residuals(&rk, &tk)
-                    .iter()
-                    .zip(&cur)
-                    .map(|(a, b)| (a - b) / h)
-                    .collect()
-            })
-            .collect();
-        let mut hm = nalgebra::Matrix5::<f64>::zeros();
-        let mut g = nalgebra::Vector5::<f64>::zeros();
-        for a in 0..5 {
-            g[a] = cols[a].iter().zip(&cur).map(|(j, e)| j * e).sum();
-            for b in a..5 {
-                let v: f64 = cols[a].iter().zip(&cols[b]).map(|(x, y)| x * y).sum();
-                hm[(a, b)] = v;
-                hm[(b, a)] = v;
+        let (jtj, g) = *normal_eq.get_or_insert_with(|| {
+            // Forward-difference Jacobian, accumulated straight into JᵀJ and Jᵀr (5x5, 5).
+            let h = 1e-7;
+            let cols: Vec<Vec<f64>> = (0..5)
+                .map(|k| {
+                    let mut p = [0.0; 5];
+                    p[k] = h;
+                    let (rk, tk) = model(&r, &t, &p);
+                    residuals(&rk, &tk)
+                        .iter()
+                        .zip(&cur)
+                        .map(|(a, b)| (a - b) / h)
+                        .collect()
+                })
+                .collect();
+            let mut jtj = nalgebra::Matrix5::<f64>::zeros();
+            let mut g = nalgebra::Vector5::<f64>::zeros();
+            for a in 0..5 {
+                g[a] = cols[a].iter().zip(&cur).map(|(j, e)| j * e).sum();
+                for b in a..5 {
+                    let v: f64 = cols[a].iter().zip(&cols[b]).map(|(x, y)| x * y).sum();
+                    jtj[(a, b)] = v;
+                    jtj[(b, a)] = v;
+                }
             }
-        }
+            (jtj, g)
+        });
+        let mut hm = jtj;
         for k in 0..5 {
             hm[(k, k)] *= 1.0 + lambda;
         }
@@ -600,6 +608,7 @@ fn refine_motion(
         if next_cost < cur_cost {
             let gain = (cur_cost - next_cost) / cur_cost.max(f64::MIN_POSITIVE);
             (r, t, cur, cur_cost) = (rn, tn, next, next_cost);
+            normal_eq = None;
             lambda = (lambda * 0.3).max(1e-9);
             // Converged: a step of 1e-10 rad (or on the unit sphere) moves nothing by a
             // pixel's billionth; a relative gain under 1e-12 is rounding.
