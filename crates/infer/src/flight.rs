@@ -37,7 +37,8 @@ pub struct FlyArgs {
     /// Exported model (`dftrain export`), its .json sidecar beside it.
     #[arg(long, default_value = "models/demo.safetensors")]
     pub model: PathBuf,
-    /// Loop and manoeuvre settings (TOML: [fly], [manoeuvre]); see configs/fly.toml.
+    /// Loop, manoeuvre, MAVLink and matching settings (TOML: [fly], [manoeuvre], [mavlink],
+    /// [stereo]); see configs/fly.toml.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Legs per flight (overrides fly.legs).

@@ -1254,6 +1254,15 @@ mod tests {
         (cost, guide)
     }
 
+    /// The default penalties (SgmConfig: P1 10, P2 120, edge-aware γ 16).
+    fn penalties() -> Penalties {
+        Penalties {
+            p1: 10,
+            p2: 120,
+            p2_gamma: 16,
+        }
+    }
+
     fn state_of(l: &[u8; K]) -> [u8; STATE] {
         let mut s = [BIG; STATE];
         s[MID..MID + K].copy_from_slice(l);
@@ -1377,11 +1386,7 @@ mod tests {
             })
             .collect();
         let dims = Dims { w, h, d: 72 };
-        let pen = Penalties {
-            p1: 10,
-            p2: 120,
-            p2_gamma: 16,
-        };
+        let pen = penalties();
         let input = PassInput {
             cost: &cost,
             off: &off,
@@ -1435,11 +1440,7 @@ mod tests {
         let mut seed = 17u64;
         let (cost, guide) = random_volume(w, h, &mut seed);
         let off = vec![0u16; w * h];
-        let pen = Penalties {
-            p1: 10,
-            p2: 120,
-            p2_gamma: 16,
-        };
+        let pen = penalties();
         let dims = Dims { w, h, d: K };
         let input = PassInput {
             cost: &cost,
@@ -1555,11 +1556,7 @@ mod tests {
         let (cost, guide) = random_volume(w, h, &mut seed);
         let off = vec![0u16; w * h];
         let dims = Dims { w, h, d: K };
-        let pen = Penalties {
-            p1: 10,
-            p2: 120,
-            p2_gamma: 16,
-        };
+        let pen = penalties();
         let (f, b) = crate::sgm::aggregate(&cost, &guide, dims, pen);
         let want = crate::post::winner_take_all(&f, &b, w, h, K, 0.05);
         let input = PassInput {
