@@ -11,7 +11,7 @@
 //! writes from another Origin.
 //!
 //! Requests are handled by [`Annotator::handle`], a plain function of the request, so the API
-//! is tested without sockets; [`serve`] puts it behind tiny_http.
+//! is tested without sockets; [`Server`] puts it behind tiny_http.
 
 use deepfly_core::boxes::{MAX_BOXES, sort_left_to_right};
 use deepfly_core::dataset::{CheckLevel, Dataset, Label, LabelState, valid_id};
@@ -434,24 +434,45 @@ fn same_origin(r: &Request) -> bool {
     }
 }
 
-/// Serves `annotator` on `address` (for example `127.0.0.1:8080`) with `threads` workers,
-/// until the process ends.
-pub fn serve(annotator: Arc<Annotator>, address: &str, threads: usize) -> std::io::Result<()> {
-    let server = Arc::new(tiny_http::Server::http(address).map_err(std::io::Error::other)?);
-    let workers: Vec<_> = (0..threads.max(1))
-        .map(|_| {
-            let (server, a) = (server.clone(), annotator.clone());
-            std::thread::spawn(move || {
-                for req in server.incoming_requests() {
-                    respond(&a, req);
-                }
-            })
+/// A labelling server bound to its address, not yet answering: bind first so that the real
+/// address (port 0 picks a free one) is known before anyone is told where to look.
+pub struct Server {
+    http: Arc<tiny_http::Server>,
+}
+
+impl Server {
+    /// Binds `address` (for example `127.0.0.1:8080`; port 0 lets the system choose).
+    pub fn bind(address: &str) -> std::io::Result<Self> {
+        let http = tiny_http::Server::http(address).map_err(std::io::Error::other)?;
+        Ok(Self {
+            http: Arc::new(http),
         })
-        .collect();
-    for w in workers {
-        let _ = w.join();
     }
-    Ok(())
+
+    /// The address actually bound.
+    pub fn local_addr(&self) -> std::net::SocketAddr {
+        self.http
+            .server_addr()
+            .to_ip()
+            .expect("bound with Server::http, so an IP address")
+    }
+
+    /// Answers requests for `annotator` with `threads` workers, until the process ends.
+    pub fn run(self, annotator: Arc<Annotator>, threads: usize) {
+        let workers: Vec<_> = (0..threads.max(1))
+            .map(|_| {
+                let (server, a) = (self.http.clone(), annotator.clone());
+                std::thread::spawn(move || {
+                    for req in server.incoming_requests() {
+                        respond(&a, req);
+                    }
+                })
+            })
+            .collect();
+        for w in workers {
+            let _ = w.join();
+        }
+    }
 }
 
 fn respond(a: &Annotator, mut req: tiny_http::Request) {

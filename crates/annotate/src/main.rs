@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use deepfly_annotate::{Annotator, serve};
+use deepfly_annotate::{Annotator, Server};
 use deepfly_core::convert::{self, LabelFormat};
 use deepfly_core::dataset::Dataset;
 use std::path::PathBuf;
@@ -25,6 +25,7 @@ enum Cmd {
     /// Serve DATASET's labelling page (bound to 127.0.0.1 unless --host says otherwise).
     Serve {
         dataset: PathBuf,
+        /// Port to listen on; 0 picks a free one (the printed URL names it).
         #[arg(long, default_value_t = 8080)]
         port: u16,
         /// Address to listen on; 0.0.0.0 lets other machines label too (no authentication).
@@ -66,11 +67,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 a = a.with_suggestions(s)?;
             }
             let address = format!("{host}:{port}");
+            let server = Server::bind(&address).with_context(|| format!("serving on {address}"))?;
             println!(
-                "dfannotate: labelling {} at http://{address}/",
-                dataset.display()
+                "dfannotate: labelling {} at http://{}/",
+                dataset.display(),
+                server.local_addr()
             );
-            serve(Arc::new(a), &address, 4).with_context(|| format!("serving on {address}"))?;
+            server.run(Arc::new(a), 4);
         }
         Cmd::Export {
             dataset,

@@ -9,6 +9,8 @@ use deepfly_core::dataset::{Dataset, Label};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 
+mod common;
+
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
@@ -248,26 +250,15 @@ fn a_dataset_with_errors_is_refused_and_named() {
     assert!(e.contains("000001.json") && e.contains("error"), "{e}");
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 #[test]
 fn over_a_real_socket() {
     let dir = sample_copy();
     let root = dir.path().join("sample");
     let a = std::sync::Arc::new(Annotator::open(&root).unwrap());
-    let port = free_port();
-    let addr = format!("127.0.0.1:{port}");
-    {
-        let addr = addr.clone();
-        std::thread::spawn(move || deepfly_annotate::serve(a, &addr, 2));
-    }
-    std::thread::sleep(std::time::Duration::from_millis(200));
+    // Port 0: the system picks a free port, so tests side by side never share one.
+    let server = deepfly_annotate::Server::bind("127.0.0.1:0").unwrap();
+    let addr = server.local_addr();
+    std::thread::spawn(move || server.run(a, 2));
     let base = format!("http://{addr}");
     let page = ureq::get(&format!("{base}/")).call().unwrap();
     let html = page.into_body().read_to_string().unwrap();
@@ -309,18 +300,8 @@ fn over_a_real_socket() {
 fn kill_9_during_a_burst_of_saves_leaves_every_label_whole() {
     let dir = sample_copy();
     let root = dir.path().join("sample");
-    let port = free_port();
-    let mut server = std::process::Command::new(env!("CARGO_BIN_EXE_dfannotate"))
-        .args(["serve", root.to_str().unwrap(), "--port", &port.to_string()])
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let base = format!("http://127.0.0.1:{port}");
-    let t0 = std::time::Instant::now();
-    while ureq::get(&format!("{base}/api/dataset")).call().is_err() {
-        assert!(t0.elapsed().as_secs() < 10, "the server did not start");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    let served = common::serve(&root);
+    let base = served.base.clone();
     let ids = ["000000", "000001", "000002", "000003"];
     let originals: Vec<Vec<u8>> = ids
         .iter()
@@ -330,32 +311,45 @@ fn kill_9_during_a_burst_of_saves_leaves_every_label_whole() {
         json!({ "state": "labelled", "boxes": [bx(10.0, 10.0, 300.0, 200.0)] }),
         json!({ "state": "labelled", "boxes": [bx(5.0, 5.0, 100.0, 100.0), bx(200.0, 5.0, 630.0, 360.0)] }),
     ];
-    let b2 = base.clone();
-    let ls = labels.clone();
-    let client = std::thread::spawn(move || {
-        let mut n = 0;
+    let saves = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let (b2, ls, n) = (base.clone(), labels.clone(), saves.clone());
+    // The client saves until the server dies and says why it stopped.
+    let client = std::thread::spawn(move || -> String {
         for i in 0.. {
             let id = ids[i % ids.len()];
             let url = format!("{b2}/api/samples/{id}/label");
-            let Ok(mut r) = ureq::get(&url).call() else {
-                break;
-            };
-            let Ok(cur) = r.body_mut().read_json::<Value>() else {
-                break;
+            let cur: Value = match ureq::get(&url).call() {
+                Ok(mut r) => match r.body_mut().read_json() {
+                    Ok(v) => v,
+                    Err(e) => return format!("reading {url}: {e}"),
+                },
+                Err(e) => return format!("GET {url}: {e}"),
             };
             let body = json!({ "version": cur["version"], "label": ls[i % 2] });
-            if ureq::put(&url).send_json(&body).is_err() {
-                break;
+            if let Err(e) = ureq::put(&url).send_json(&body) {
+                return format!("PUT {url}: {e}");
             }
-            n += 1;
+            n.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         }
-        n
+        unreachable!()
     });
-    std::thread::sleep(std::time::Duration::from_millis(600));
-    server.kill().unwrap(); // SIGKILL
-    server.wait().unwrap();
-    let saves = client.join().unwrap();
-    assert!(saves > 10, "only {saves} saves before the kill");
+    // Kill mid-burst: after at least 20 saves, whatever the machine's speed.
+    let t0 = std::time::Instant::now();
+    while saves.load(std::sync::atomic::Ordering::SeqCst) < 20 {
+        assert!(
+            !client.is_finished(),
+            "the client stopped before the kill: {}",
+            client.join().unwrap()
+        );
+        assert!(t0.elapsed().as_secs() < 30, "fewer than 20 saves in 30 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let mut served = served;
+    served.child.kill().unwrap(); // SIGKILL
+    served.child.wait().unwrap();
+    let why = client.join().unwrap();
+    let saves = saves.load(std::sync::atomic::Ordering::SeqCst);
+    println!("{saves} saves, then {why}");
     let allowed: Vec<Label> = labels
         .iter()
         .map(|l| serde_json::from_value(l.clone()).unwrap())

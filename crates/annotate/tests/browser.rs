@@ -8,7 +8,9 @@
 use deepfly_core::dataset::{Label, LabelState};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
+
+mod common;
 
 fn here() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
@@ -51,34 +53,11 @@ fn label_two_maps_in_chromium() {
         .status()
         .unwrap();
     assert!(copy.success());
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    struct Kill(std::process::Child);
-    impl Drop for Kill {
-        fn drop(&mut self) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-    let _server = Kill(
-        Command::new(env!("CARGO_BIN_EXE_dfannotate"))
-            .args(["serve", root.to_str().unwrap(), "--port", &port.to_string()])
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let t0 = std::time::Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(t0.elapsed().as_secs() < 10, "the server did not start");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    let served = common::serve(&root);
     let shot = dir.path().join("first.png");
     let out = Command::new("node")
         .arg(here().join("tests/browser/label.js"))
-        .arg(format!("http://127.0.0.1:{port}/"))
+        .arg(format!("{}/", served.base))
         .arg(&shot)
         .output()
         .unwrap();
