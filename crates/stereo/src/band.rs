@@ -1380,8 +1380,9 @@ mod tests {
         let mut o = 20i32;
         let off: Vec<u16> = (0..w * h)
             .map(|_| {
-                o = (o + [0, 0, 1, -1, 2, -2, 7, -9, 40, -40][lcg(&mut seed) as usize % 10])
-                    .clamp(0, 40);
+                // Shifts of every kind: none, register shuffles, memory, the band's edges.
+                let jumps = [0, 0, 1, -1, 2, -2, 7, -9, 40, -40, 31, -32, 33, -33, 34];
+                o = (o + jumps[lcg(&mut seed) as usize % jumps.len()]).clamp(0, 40);
                 o as u16
             })
             .collect();
