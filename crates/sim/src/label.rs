@@ -150,17 +150,52 @@ struct Cand {
     y1: usize,
 }
 
+/// The labeller's per-map working memory, kept per thread: fresh, its 3.5 MB at 640x368
+/// were page-faulted in on every map (a third of the labelling time).
+#[derive(Default)]
+struct Scratch {
+    raw: Vec<bool>,
+    across: Vec<bool>,
+    blocked: Vec<bool>,
+    weights: Vec<f64>,
+    row: Vec<f64>,
+    blocked_rows: Vec<u32>,
+}
+
 fn label_grey(grey: &[u8], w: usize, h: usize, cfg: &LabelConfig) -> Vec<NavBox> {
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+    }
+    SCRATCH.with(|s| label_with(&mut s.borrow_mut(), grey, w, h, cfg))
+}
+
+fn label_with(
+    scratch: &mut Scratch,
+    grey: &[u8],
+    w: usize,
+    h: usize,
+    cfg: &LabelConfig,
+) -> Vec<NavBox> {
     if w == 0 || h == 0 {
         return Vec::new();
     }
+    let Scratch {
+        raw,
+        across,
+        blocked,
+        weights,
+        row,
+        blocked_rows,
+    } = scratch;
     let t = cfg.obstacle_grey.max(1);
     // 1. Obstacles, grown by the margin (a square window): a running count across each
     // row, then down each column — O(1) per pixel whatever the margin.
     let m = cfg.margin_px as usize;
-    let raw: Vec<bool> = grey.iter().map(|&g| g >= t).collect();
-    let across = grow(&raw, w, h, m, true);
-    let blocked = grow(&across, w, h, m, false);
+    raw.clear();
+    raw.extend(grey.iter().map(|&g| g >= t));
+    grow(raw, w, h, m, true, across);
+    grow(across, w, h, m, false, blocked);
+    let blocked: &[bool] = blocked;
     // 2. Weights: darkness times centrality, the centre term split into x and y parts.
     let (hw, hh) = (w as f64 / 2.0, h as f64 / 2.0);
     let k = (1.0 - cfg.edge_weight as f64) / 2.0;
@@ -179,44 +214,46 @@ fn label_grey(grey: &[u8], w: usize, h: usize, cfg: &LabelConfig) -> Vec<NavBox>
     let dark: Vec<f64> = (0..256)
         .map(|g| 1.0 - (1.0 - cfg.grey_weight as f64) * g as f64 / t as f64)
         .collect();
-    let weights = sat(w, h, |x, y| {
-        if blocked[y * w + x] {
-            0.0
-        } else {
-            dark[grey[y * w + x] as usize] * (1.0 - col_term[x] - row_term[y])
+    sat(w, h, weights, row, |y, out| {
+        let (b, g) = (&blocked[y * w..(y + 1) * w], &grey[y * w..(y + 1) * w]);
+        let rt = row_term[y];
+        for (((o, &b), &g), &ct) in out.iter_mut().zip(b).zip(g).zip(&col_term) {
+            *o = if b {
+                0.0
+            } else {
+                dark[g as usize] * (1.0 - ct - rt)
+            };
         }
     });
-    let blocked_rows = row_prefix(&blocked, w, h);
+    row_prefix(blocked, w, h, blocked_rows);
+    let (weights, blocked_rows): (&[f64], &[u32]) = (weights, blocked_rows);
     // 3. Candidates: maximal free rectangles by the histogram method.
     let min_area = (cfg.min_area as f64 * (w * h) as f64).ceil() as usize;
     let mut heights = vec![0usize; w];
     let mut left = vec![0usize; w];
     let mut right = vec![0usize; w];
-    let mut stack: Vec<usize> = Vec::with_capacity(w);
+    // (height, column): the heights on the stack without a lookup each.
+    let mut stack: Vec<(usize, usize)> = Vec::with_capacity(w);
     let mut cands: Vec<Cand> = Vec::new();
     for y in 0..h {
-        for x in 0..w {
-            heights[x] = if blocked[y * w + x] {
-                0
-            } else {
-                heights[x] + 1
-            };
+        for (hx, &b) in heights.iter_mut().zip(&blocked[y * w..(y + 1) * w]) {
+            *hx = if b { 0 } else { *hx + 1 };
         }
         stack.clear();
-        for x in 0..w {
-            while stack.last().is_some_and(|&s| heights[s] >= heights[x]) {
+        for (x, (&hx, l)) in heights.iter().zip(left.iter_mut()).enumerate() {
+            while stack.last().is_some_and(|&(hs, _)| hs >= hx) {
                 stack.pop();
             }
-            left[x] = stack.last().map_or(0, |&s| s + 1);
-            stack.push(x);
+            *l = stack.last().map_or(0, |&(_, s)| s + 1);
+            stack.push((hx, x));
         }
         stack.clear();
-        for x in (0..w).rev() {
-            while stack.last().is_some_and(|&s| heights[s] >= heights[x]) {
+        for (x, (&hx, r)) in heights.iter().zip(right.iter_mut()).enumerate().rev() {
+            while stack.last().is_some_and(|&(hs, _)| hs >= hx) {
                 stack.pop();
             }
-            right[x] = stack.last().map_or(w, |&s| s);
-            stack.push(x);
+            *r = stack.last().map_or(w, |&(_, s)| s);
+            stack.push((hx, x));
         }
         for x in 0..w {
             let hgt = heights[x];
@@ -239,7 +276,7 @@ fn label_grey(grey: &[u8], w: usize, h: usize, cfg: &LabelConfig) -> Vec<NavBox>
                 continue;
             }
             cands.push(Cand {
-                score: rect_sum(&weights, w, x0, x1, y0, y1),
+                score: rect_sum(weights, w, x0, x1, y0, y1),
                 x0,
                 x1,
                 y0,
@@ -294,38 +331,69 @@ fn label_grey(grey: &[u8], w: usize, h: usize, cfg: &LabelConfig) -> Vec<NavBox>
 }
 
 /// A mask grown by `m` pixels along rows (`across`) or columns: a pixel is set when any
-/// pixel within `m` of it on its row (column) is.
-fn grow(mask: &[bool], w: usize, h: usize, m: usize, across: bool) -> Vec<bool> {
-    let (n, lines, step, stride) = if across { (w, h, 1, w) } else { (h, w, w, 1) };
-    let mut out = vec![false; w * h];
-    for line in 0..lines {
-        let at = |i: usize| line * stride + i * step;
-        // Count of set pixels in the window [i - m, i + m].
-        let mut count = (0..m.min(n)).filter(|&i| mask[at(i)]).count();
-        for i in 0..n {
-            if i + m < n && mask[at(i + m)] {
-                count += 1;
+/// pixel within `m` of it on its row (column) is. A running count of the set pixels in the
+/// window, O(1) per pixel whatever the margin; down the columns the counts of a whole row
+/// advance together, so the image is read row by row.
+/// Writes into `out`.
+fn grow(mask: &[bool], w: usize, h: usize, m: usize, across: bool, out: &mut Vec<bool>) {
+    out.clear();
+    out.resize(w * h, false);
+    if across {
+        // Along a row, from the row's prefix counts: set pixels in [i − m, i + m].
+        let mut prefix = vec![0u32; w + 1];
+        for (src, dst) in mask.chunks_exact(w).zip(out.chunks_exact_mut(w)) {
+            let mut run = 0;
+            for (p, &v) in prefix[1..].iter_mut().zip(src) {
+                run += v as u32;
+                *p = run;
             }
-            if i > m && mask[at(i - m - 1)] {
-                count -= 1;
+            for (i, d) in dst.iter_mut().enumerate() {
+                *d = prefix[(i + m + 1).min(w)] > prefix[i.saturating_sub(m)];
             }
-            out[at(i)] = count > 0;
+        }
+    } else {
+        let row = |i: usize| &mask[i * w..(i + 1) * w];
+        let mut count = vec![0u32; w];
+        for i in 0..m.min(h) {
+            for (c, &v) in count.iter_mut().zip(row(i)) {
+                *c += v as u32;
+            }
+        }
+        for (i, dst) in out.chunks_exact_mut(w).enumerate() {
+            if i + m < h {
+                for (c, &v) in count.iter_mut().zip(row(i + m)) {
+                    *c += v as u32;
+                }
+            }
+            if i > m {
+                for (c, &v) in count.iter_mut().zip(row(i - m - 1)) {
+                    *c -= v as u32;
+                }
+            }
+            for (d, &c) in dst.iter_mut().zip(&count) {
+                *d = c > 0;
+            }
         }
     }
-    out
 }
 
-/// Summed-area table with a zero first row and column: `(w+1)·(h+1)` values.
-fn sat(w: usize, h: usize, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
-    let mut s = vec![0.0; (w + 1) * (h + 1)];
+/// Summed-area table with a zero first row and column: `(w+1)·(h+1)` values; `row(y, out)`
+/// writes row `y`'s `w` values into `f`. (Sums in the same order as a pixel-by-pixel
+/// table: each entry is the one above plus the running sum of its row.) Into `s`.
+fn sat(w: usize, h: usize, s: &mut Vec<f64>, f: &mut Vec<f64>, row: impl Fn(usize, &mut [f64])) {
+    s.clear();
+    s.resize((w + 1) * (h + 1), 0.0);
+    f.resize(w, 0.0);
     for y in 0..h {
+        row(y, f);
+        let (above, below) = s.split_at_mut((y + 1) * (w + 1));
+        let (above, cur) = (&above[y * (w + 1) + 1..], &mut below[1..w + 1]);
         let mut run = 0.0;
-        for x in 0..w {
-            run += f(x, y);
-            s[(y + 1) * (w + 1) + x + 1] = s[y * (w + 1) + x + 1] + run;
+        for ((c, &a), &v) in cur.iter_mut().zip(above).zip(f.iter()) {
+            run += v;
+            *c = a + run;
         }
     }
-    s
 }
 
 /// Sum over columns `[x0, x1)` and rows `[y0, y1)`.
@@ -334,15 +402,21 @@ fn rect_sum(s: &[f64], w: usize, x0: usize, x1: usize, y0: usize, y1: usize) -> 
     at(x1, y1) - at(x0, y1) - at(x1, y0) + at(x0, y0)
 }
 
-/// Per-row prefix counts of blocked pixels: row `y` holds `w + 1` counts.
-fn row_prefix(blocked: &[bool], w: usize, h: usize) -> Vec<u32> {
-    let mut p = vec![0u32; (w + 1) * h];
-    for y in 0..h {
-        for x in 0..w {
-            p[y * (w + 1) + x + 1] = p[y * (w + 1) + x] + blocked[y * w + x] as u32;
+/// Per-row prefix counts of blocked pixels: row `y` holds `w + 1` counts. Into `p`.
+fn row_prefix(blocked: &[bool], w: usize, h: usize, p: &mut Vec<u32>) {
+    p.resize((w + 1) * h, 0);
+    for (row, b) in p
+        .chunks_exact_mut(w + 1)
+        .zip(blocked.chunks_exact(w))
+        .take(h)
+    {
+        row[0] = 0;
+        let mut run = 0;
+        for (o, &v) in row[1..].iter_mut().zip(b) {
+            run += v as u32;
+            *o = run;
         }
     }
-    p
 }
 
 #[cfg(test)]
@@ -463,8 +537,8 @@ mod tests {
         assert_eq!(corners(&all(f32::INFINITY)), vec![[0.0, 0.0, 640.0, 368.0]]);
     }
 
-    /// The running-count dilation equals the definition: set when any pixel within the
-    /// square window of radius m is.
+    /// The dilation (prefix counts along rows, running counts down columns) equals the
+    /// definition: set when any pixel within the square window of radius m is.
     #[test]
     fn grown_mask_equals_brute_force() {
         let (w, h) = (37, 23);
@@ -475,8 +549,11 @@ mod tests {
                 state >> 28 == 0
             })
             .collect();
+        // The buffers are reused from one margin to the next, as the labeller reuses them.
+        let (mut a, mut g) = (vec![true; 3], Vec::new());
         for m in [0, 1, 3, 8, 40] {
-            let g = grow(&grow(&mask, w, h, m, true), w, h, m, false);
+            grow(&mask, w, h, m, true, &mut a);
+            grow(&a, w, h, m, false, &mut g);
             for y in 0..h {
                 for x in 0..w {
                     let any = (y.saturating_sub(m)..(y + m + 1).min(h)).any(|yy| {
@@ -486,6 +563,19 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The working memory kept between calls (per thread) leaves no trace: a map labelled
+    /// after a smaller and a differently shaped one gets the boxes it got first.
+    #[test]
+    fn reused_working_memory_gives_the_same_boxes() {
+        let a = map(230, 10, &[(40, 60, 200, 300), (400, 40, 610, 330)]);
+        let first = auto_label(&a, &LabelConfig::default());
+        let small =
+            GrayImage::from_fn(90, 400, |x, y| image::Luma([((x * 7 + y * 3) % 256) as u8]));
+        auto_label(&small, &LabelConfig::default());
+        assert_eq!(auto_label(&a, &LabelConfig::default()), first);
+        assert_eq!(first.len(), 2);
     }
 
     #[test]
