@@ -166,7 +166,12 @@ fn label_grey(grey: &[u8], w: usize, h: usize, cfg: &LabelConfig) -> Vec<NavBox>
     thread_local! {
         static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
     }
-    SCRATCH.with(|s| label_with(&mut s.borrow_mut(), grey, w, h, cfg))
+    // Taken out for the call, not borrowed: were the labeller ever to wait on rayon, a job
+    // stolen meanwhile on this thread would find it empty and make its own, not panic.
+    let mut scratch = SCRATCH.with_borrow_mut(std::mem::take);
+    let boxes = label_with(&mut scratch, grey, w, h, cfg);
+    SCRATCH.with_borrow_mut(|s| *s = scratch);
+    boxes
 }
 
 fn label_with(
