@@ -193,8 +193,8 @@ fn label_with(
         blocked_rows,
     } = scratch;
     let t = cfg.obstacle_grey.max(1);
-    // 1. Obstacles, grown by the margin (a square window): a running count across each
-    // row, then down each column — O(1) per pixel whatever the margin.
+    // 1. Obstacles, grown by the margin (a square window): across each row, then down each
+    // column — O(1) per pixel whatever the margin.
     let m = cfg.margin_px as usize;
     raw.clear();
     raw.extend(grey.iter().map(|&g| g >= t));
@@ -336,10 +336,9 @@ fn label_with(
 }
 
 /// A mask grown by `m` pixels along rows (`across`) or columns: a pixel is set when any
-/// pixel within `m` of it on its row (column) is. A running count of the set pixels in the
-/// window, O(1) per pixel whatever the margin; down the columns the counts of a whole row
-/// advance together, so the image is read row by row.
-/// Writes into `out`.
+/// pixel within `m` of it on its row (column) is; into `out`. Along rows from each row's
+/// prefix counts, down columns by running counts of the window that a whole row advances at
+/// once (the image is read row by row): O(1) per pixel whatever the margin.
 fn grow(mask: &[bool], w: usize, h: usize, m: usize, across: bool, out: &mut Vec<bool>) {
     out.clear();
     out.resize(w * h, false);
@@ -382,9 +381,9 @@ fn grow(mask: &[bool], w: usize, h: usize, m: usize, across: bool, out: &mut Vec
     }
 }
 
-/// Summed-area table with a zero first row and column: `(w+1)·(h+1)` values; `row(y, out)`
-/// writes row `y`'s `w` values into `f`. (Sums in the same order as a pixel-by-pixel
-/// table: each entry is the one above plus the running sum of its row.) Into `s`.
+/// Summed-area table into `s`, with a zero first row and column: `(w+1)·(h+1)` values of
+/// which `row(y, out)` gives row `y`'s `w` (`f` holds them). Each entry is the one above plus
+/// the running sum of its row, the order of a pixel-by-pixel table, so the same bits.
 fn sat(w: usize, h: usize, s: &mut Vec<f64>, f: &mut Vec<f64>, row: impl Fn(usize, &mut [f64])) {
     s.clear();
     s.resize((w + 1) * (h + 1), 0.0);
