@@ -30,27 +30,33 @@ fn jpegs(dir: &Path) -> Option<Vec<PathBuf>> {
 }
 
 fn stream(files: &[PathBuf], no_length: bool) {
-    let port = common::free_tcp_port();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/mjpeg_server.py");
     let mut cmd = Command::new("python3");
-    cmd.arg(script).args([
-        "--port",
-        &port.to_string(),
-        "--fps",
-        "20",
-        "--duration",
-        "2",
-    ]);
+    cmd.arg(script)
+        .args(["--port", "0", "--fps", "20", "--duration", "2"]);
     if no_length {
         cmd.arg("--no-length");
     }
-    let mut server = cmd.args(files).spawn().unwrap();
+    let mut server = cmd
+        .args(files)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
     let sent: Vec<image::GrayImage> = files
         .iter()
         .map(|f| image::open(f).unwrap().to_luma8())
         .collect();
-    // The server needs a moment to listen.
-    std::thread::sleep(std::time::Duration::from_millis(700));
+    // The server prints its port once it listens (however long Python takes to start).
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(server.stdout.take().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    let port: u16 = line
+        .trim()
+        .parse()
+        .unwrap_or_else(|_| panic!("the MJPEG peer printed no port: {line:?}"));
     let mut src = MjpegSource::open(&format!("http://127.0.0.1:{port}/stream.mjpg")).unwrap();
     let mut t = f64::NEG_INFINITY;
     for _ in 0..8 {

@@ -12,11 +12,6 @@ pub fn free_udp_port() -> u16 {
     s.local_addr().unwrap().port()
 }
 
-pub fn free_tcp_port() -> u16 {
-    let s = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    s.local_addr().unwrap().port()
-}
-
 /// Whether `program args` runs and succeeds; `what` names the peer in the notice.
 pub fn have(program: &str, args: &[&str], what: &str) -> bool {
     let ok = Command::new(program)

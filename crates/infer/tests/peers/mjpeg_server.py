@@ -5,6 +5,9 @@ in the test) at --fps, for --duration seconds, then ends the stream.
 
     mjpeg_server.py --port P --fps 15 --duration 3 [--no-length] A.jpg B.jpg ...
 
+Prints the port it listens on once it does (--port 0: a free one, so nothing can take it
+between the choice and the bind).
+
 --no-length leaves out each part's Content-Length (some cameras do), so the client must find
 the next boundary itself.
 """
@@ -48,5 +51,6 @@ class Stream(http.server.BaseHTTPRequestHandler):
 
 
 srv = http.server.HTTPServer(("127.0.0.1", args.port), Stream)
+print(srv.server_address[1], flush=True)
 srv.timeout = args.duration + 5
 srv.handle_request()  # one client, then exit
