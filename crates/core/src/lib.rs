@@ -11,6 +11,7 @@
 //! - [`atomic`]: atomic writes;
 //! - [`draw`]: maps with boxes and waypoints as pictures;
 //! - [`progress`]: progress of long jobs (a bar on a terminal, plain lines otherwise);
+//! - [`scratch`]: working memory kept per thread between calls;
 //! - [`model`]: the exported-model contract (architecture, sidecar) between dftrain and dfinfer;
 //! - [`shared`]: the workplace's shared data, for tests and benchmarks.
 
@@ -24,6 +25,7 @@ pub mod disparity;
 pub mod draw;
 pub mod model;
 pub mod progress;
+pub mod scratch;
 pub mod shared;
 pub mod target;
 pub mod waypoint;

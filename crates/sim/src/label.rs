@@ -166,12 +166,7 @@ fn label_grey(grey: &[u8], w: usize, h: usize, cfg: &LabelConfig) -> Vec<NavBox>
     thread_local! {
         static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
     }
-    // Taken out for the call, not borrowed: were the labeller ever to wait on rayon, a job
-    // stolen meanwhile on this thread would find it empty and make its own, not panic.
-    let mut scratch = SCRATCH.with_borrow_mut(std::mem::take);
-    let boxes = label_with(&mut scratch, grey, w, h, cfg);
-    SCRATCH.with_borrow_mut(|s| *s = scratch);
-    boxes
+    deepfly_core::scratch::with_scratch(&SCRATCH, |s| label_with(s, grey, w, h, cfg))
 }
 
 fn label_with(
@@ -569,17 +564,20 @@ mod tests {
         }
     }
 
-    /// The working memory kept between calls (per thread) leaves no trace: a map labelled
-    /// after a smaller and a differently shaped one gets the boxes it got first.
+    /// The working memory kept between calls (per thread) leaves no trace: the map of
+    /// `two_gaps_left_to_right`, labelled after maps of other sizes and shapes, still gets
+    /// the boxes worked out there by hand.
     #[test]
     fn reused_working_memory_gives_the_same_boxes() {
         let a = map(230, 10, &[(40, 60, 200, 300), (400, 40, 610, 330)]);
-        let first = auto_label(&a, &LabelConfig::default());
-        let small =
-            GrayImage::from_fn(90, 400, |x, y| image::Luma([((x * 7 + y * 3) % 256) as u8]));
-        auto_label(&small, &LabelConfig::default());
-        assert_eq!(auto_label(&a, &LabelConfig::default()), first);
-        assert_eq!(first.len(), 2);
+        let want = vec![[48.0, 68.0, 192.0, 292.0], [408.0, 48.0, 602.0, 322.0]];
+        assert_eq!(corners(&auto_label(&a, &LabelConfig::default())), want);
+        for (w, h) in [(90, 400), (700, 20)] {
+            let other =
+                GrayImage::from_fn(w, h, |x, y| image::Luma([((x * 7 + y * 3) % 256) as u8]));
+            auto_label(&other, &LabelConfig::default());
+            assert_eq!(corners(&auto_label(&a, &LabelConfig::default())), want);
+        }
     }
 
     #[test]

@@ -204,20 +204,7 @@ pub fn translation_pair(
     })
 }
 
-/// Runs `f` on this thread's kept working memory in `key` (fresh memory would be
-/// page-faulted in on every call). The memory is taken out for the call rather than borrowed:
-/// while `f` waits on rayon, this thread may run another job — work stealing — that wants the
-/// same memory; that job then finds it empty and makes its own, where a held borrow would
-/// panic ("already borrowed").
-pub(crate) fn with_scratch<T: Default, R>(
-    key: &'static std::thread::LocalKey<std::cell::RefCell<T>>,
-    f: impl FnOnce(&mut T) -> R,
-) -> R {
-    let mut v = key.with_borrow_mut(std::mem::take);
-    let r = f(&mut v);
-    key.with_borrow_mut(|s| *s = v);
-    r
-}
+pub(crate) use deepfly_core::scratch::with_scratch;
 
 /// Smallest image side accepted.
 pub const MIN_SIDE: u32 = 16;
