@@ -244,16 +244,20 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
 /// memory right after storing them, one byte off, would stall on every pixel (the store
 /// cannot be forwarded to a load it only partly covers). Band shifts of up to ±2 between
 /// neighbours are register shuffles.
+///
+/// Each step's P2 comes from the image's [`P2Maps`] (`p2`: the vertical, two diagonal and
+/// horizontal rows for this row and pass, indexed by column) and the jump `min L(q) + P2` is
+/// formed in vector registers from broadcast loads: no per-pixel intensity differences, table
+/// lookups or scalar saturation (about 15 % fewer instructions a pixel; the portable path
+/// still looks P2 up from the image, and the tests hold the two equal).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn row_avx2<const DIAG: bool>(
-    first: bool,
+unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
     forward: bool,
     crow: &[[u8; K]],
     (o, op): (&[u16], &[u16]),
-    (g, gp): (&[u8], &[u8]),
-    lut: &[u8; 256],
+    p2: [&[u8]; 4],
     p1: u8,
     prev: [&[[u8; STATE]]; 3],
     prev_min: [&[u8]; 3],
@@ -268,7 +272,9 @@ unsafe fn row_avx2<const DIAG: bool>(
     let [pvm, pam, pbm] = prev_min;
     let [cv, ca, cb] = cur;
     let [cvm, cam, cbm] = cur_min;
-    assert!(o.len() == w && op.len() == w && g.len() == w && gp.len() == w);
+    let [p2v, p2a, p2b, p2h] = p2;
+    assert!(o.len() == w && op.len() == w);
+    assert!(p2v.len() >= w && p2a.len() >= w && p2b.len() >= w && p2h.len() >= w);
     assert!(pv.len() == w && pa.len() == w && pb.len() == w);
     assert!(pvm.len() == w && pam.len() == w && pbm.len() == w);
     assert!(cv.len() == w && ca.len() == w && cb.len() == w);
@@ -288,32 +294,40 @@ unsafe fn row_avx2<const DIAG: bool>(
             _mm_extract_epi16::<0>(_mm_minpos_epu16(_mm_cvtepu8_epi16(r))) as u8
         };
         // The step from the three windows of the previous state (band index k − 1, k, k + 1)
-        // with cost `c`, the previous minimum `mq` and P2 `p2`.
-        let core = |c: __m256i, lo: __m256i, mid: __m256i, hi: __m256i, mq: u8, p2: u8| {
-            let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
-            let jump = _mm256_set1_epi8(mq.saturating_add(p2) as i8);
-            let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
-            _mm256_add_epi8(c, _mm256_sub_epi8(best, _mm256_set1_epi8(mq as i8)))
+        // with cost `c`, the previous minimum `mq` and P2 `p2` (both in every lane).
+        let core =
+            |c: __m256i, lo: __m256i, mid: __m256i, hi: __m256i, mq: __m256i, p2: __m256i| {
+                let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
+                let jump = _mm256_adds_epu8(mq, p2);
+                let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
+                _mm256_add_epi8(c, _mm256_sub_epi8(best, mq))
+            };
+        // The minimum of `v` in every lane (PHMINPOSUW leaves it in the low byte).
+        let hmin_all = |v: __m256i| -> __m256i {
+            let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+            let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
+            _mm256_broadcastb_epi8(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)))
         };
+        let splat = |b: *const u8| _mm256_set1_epi8(*b as i8);
         // A vertical or diagonal step from state `q` (band start `oq`); writes `out` and its
         // minimum `out_min` and returns the new costs.
         let step = |c: __m256i,
                     ox: i32,
                     q: *const u8,
                     oq: i32,
-                    mq: u8,
-                    p2: u8,
+                    mq: *const u8,
+                    p2: *const u8,
                     out: *mut u8,
                     out_min: &mut u8|
          -> __m256i {
-            let v = if first {
+            let v = if FIRST {
                 c
             } else {
                 let pp = q.add(window_start(ox - oq));
                 let lo = _mm256_loadu_si256(pp as *const __m256i);
                 let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
                 let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
-                core(c, lo, mid, hi, mq, p2)
+                core(c, lo, mid, hi, splat(mq), splat(p2))
             };
             _mm256_storeu_si256(out.add(MID) as *mut __m256i, v);
             *out_min = hmin(v);
@@ -334,9 +348,9 @@ unsafe fn row_avx2<const DIAG: bool>(
                 _ => unreachable!("shifts beyond 3 take the memory path"),
             }
         };
-        let p2 = |a: u8, b: u8| *lut.get_unchecked(a.abs_diff(b) as usize);
+        let zero = 0u8;
         let mut prev = _mm256_setzero_si256();
-        let mut prev_min = 0u8;
+        let mut prev_min = _mm256_setzero_si256();
         // The previous costs at 2K of BIG padding: windows at shifts −(K + 1) ..= K + 1 read
         // 2K + s − 1 .. 2K + s + 1 + K, inside 5K.
         let mut spill = [BIG; 5 * K];
@@ -344,25 +358,26 @@ unsafe fn row_avx2<const DIAG: bool>(
             let x = if forward { xs } else { w - 1 - xs };
             let c = _mm256_loadu_si256(crow.get_unchecked(x).as_ptr() as *const __m256i);
             let ox = *o.get_unchecked(x) as i32;
-            let gx = *g.get_unchecked(x);
             // Vertical and diagonals.
             let vv = step(
                 c,
                 ox,
                 pv.get_unchecked(x).as_ptr(),
                 *op.get_unchecked(x) as i32,
-                *pvm.get_unchecked(x),
-                p2(gx, *gp.get_unchecked(x)),
+                pvm.as_ptr().add(x),
+                p2v.as_ptr().add(x),
                 cv.get_unchecked_mut(x).as_mut_ptr(),
                 cvm.get_unchecked_mut(x),
             );
+            // At the row's ends a diagonal starts afresh (`empty`, minimum 0: the step is the
+            // cost itself, whatever P2).
             let (qa, oa, ma) = if x == 0 {
-                (empty.as_ptr(), ox, 0)
+                (empty.as_ptr(), ox, &raw const zero)
             } else {
                 (
                     pa.get_unchecked(x - 1).as_ptr(),
                     *op.get_unchecked(x - 1) as i32,
-                    *pam.get_unchecked(x - 1),
+                    pam.as_ptr().add(x - 1),
                 )
             };
             let va = if DIAG {
@@ -372,7 +387,7 @@ unsafe fn row_avx2<const DIAG: bool>(
                     qa,
                     oa,
                     ma,
-                    p2(gx, *gp.get_unchecked(x.saturating_sub(1))),
+                    p2a.as_ptr().add(x),
                     ca.get_unchecked_mut(x).as_mut_ptr(),
                     cam.get_unchecked_mut(x),
                 )
@@ -380,12 +395,12 @@ unsafe fn row_avx2<const DIAG: bool>(
                 _mm256_setzero_si256()
             };
             let (qb, ob, mb) = if x + 1 == w {
-                (empty.as_ptr(), ox, 0)
+                (empty.as_ptr(), ox, &raw const zero)
             } else {
                 (
                     pb.get_unchecked(x + 1).as_ptr(),
                     *op.get_unchecked(x + 1) as i32,
-                    *pbm.get_unchecked(x + 1),
+                    pbm.as_ptr().add(x + 1),
                 )
             };
             let vb = if DIAG {
@@ -395,7 +410,7 @@ unsafe fn row_avx2<const DIAG: bool>(
                     qb,
                     ob,
                     mb,
-                    p2(gx, *gp.get_unchecked((x + 1).min(w - 1))),
+                    p2b.as_ptr().add(x),
                     cb.get_unchecked_mut(x).as_mut_ptr(),
                     cbm.get_unchecked_mut(x),
                 )
@@ -422,9 +437,9 @@ unsafe fn row_avx2<const DIAG: bool>(
                     };
                     (at(s - 1), at(s), at(s + 1))
                 };
-                core(c, lo, mid, hi, prev_min, p2(gx, *g.get_unchecked(xp)))
+                core(c, lo, mid, hi, prev_min, splat(p2h.as_ptr().add(x)))
             };
-            prev_min = hmin(v);
+            prev_min = hmin_all(v);
             prev = v;
             // Sum of the four paths (two without `DIAG`), widened to u16.
             let wide = |v: __m256i, h: usize| {
@@ -451,6 +466,100 @@ fn fresh_state() -> [u8; STATE] {
     let mut s = [BIG; STATE];
     s[MID..MID + K].fill(0);
     s
+}
+
+/// The edge-aware P2 of every path step of an image (P2 lowered across intensity edges,
+/// `Penalties::p2_between`), made once per image for both passes: a step between two pixels
+/// has the same P2 either way. Rows of `w + 2`, column x's value at x + 1; the two ends are
+/// read only by steps whose previous state is a fresh start, where P2 cannot matter.
+#[derive(Debug, Clone, Default)]
+pub struct P2Maps {
+    w: usize,
+    h: usize,
+    /// Between (y − 1, x) and (y, x).
+    v: Vec<u8>,
+    /// Between (y − 1, x − 1) and (y, x) (at x = 0: (y − 1, 0)).
+    d1: Vec<u8>,
+    /// Between (y − 1, x + 1) and (y, x) (at x = w − 1: (y − 1, w − 1)).
+    d2: Vec<u8>,
+    /// Between (y, x − 1) and (y, x).
+    hz: Vec<u8>,
+}
+
+impl P2Maps {
+    /// The maps of `input`'s image and penalties.
+    pub fn of(input: &PassInput) -> Self {
+        let mut m = Self::default();
+        m.compute(input);
+        m
+    }
+
+    /// Fills the maps for `input`, keeping the memory.
+    pub fn compute(&mut self, input: &PassInput) {
+        let Dims { w, h, .. } = input.dims;
+        let (g, pen) = (input.guide, input.pen);
+        assert_eq!(g.len(), w * h, "the guide is the image");
+        let lut: [u8; 256] = std::array::from_fn(|d| pen.p2_between(0, d as u8));
+        let row = w + 2;
+        for m in [&mut self.v, &mut self.d1, &mut self.d2, &mut self.hz] {
+            m.resize(row * h, 0);
+        }
+        (self.w, self.h) = (w, h);
+        let p2 = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
+        self.v
+            .par_chunks_mut(row)
+            .zip(self.d1.par_chunks_mut(row))
+            .zip(self.d2.par_chunks_mut(row).zip(self.hz.par_chunks_mut(row)))
+            .enumerate()
+            .for_each(|(y, ((v, d1), (d2, hz)))| {
+                let gr = &g[y * w..(y + 1) * w];
+                for m in [&mut *v, &mut *d1, &mut *d2, &mut *hz] {
+                    (m[0], m[row - 1]) = (lut[0], lut[0]);
+                }
+                for x in 0..w {
+                    hz[x + 1] = p2(gr[x], gr[x.saturating_sub(1)]);
+                }
+                if y == 0 {
+                    // No row above: never read (a pass's first row has no steps).
+                    for m in [v, d1, d2] {
+                        m.fill(lut[0]);
+                    }
+                    return;
+                }
+                let gu = &g[(y - 1) * w..y * w];
+                for x in 0..w {
+                    v[x + 1] = p2(gr[x], gu[x]);
+                    d1[x + 1] = p2(gr[x], gu[x.saturating_sub(1)]);
+                    d2[x + 1] = p2(gr[x], gu[(x + 1).min(w - 1)]);
+                }
+            });
+    }
+
+    /// P2 for the vertical, the two diagonal (`a` from column x − 1, `b` from x + 1 of the
+    /// previous row) and the horizontal step into row `y` of a pass, each indexed by column.
+    fn rows(&self, y: usize, forward: bool) -> [&[u8]; 4] {
+        let (w, row) = (self.w, self.w + 2);
+        // Row `y` of a map from column `from` − 1 on.
+        let at = |y: usize, from: usize| y * row + from..y * row + from + w;
+        if forward {
+            [
+                &self.v[at(y, 1)],
+                &self.d1[at(y, 1)],
+                &self.d2[at(y, 1)],
+                &self.hz[at(y, 1)],
+            ]
+        } else {
+            // From row y + 1: the vertical edge below, `a` from (y + 1, x − 1) — d2 of that
+            // pixel — and `b` from (y + 1, x + 1) — its d1; the horizontal from x + 1.
+            let yb = (y + 1).min(self.h - 1);
+            [
+                &self.v[at(yb, 1)],
+                &self.d2[at(yb, 0)],
+                &self.d1[at(yb, 2)],
+                &self.hz[at(y, 2)],
+            ]
+        }
+    }
 }
 
 /// Inputs shared by every row of a pass.
@@ -537,19 +646,19 @@ impl PassState {
     }
 
     /// Computes the next row in scan order and writes the sum of its four paths (two without
-    /// diagonals) to `out` (`[x][K]`, u16).
-    pub fn row(&mut self, input: &PassInput, out: &mut [u16]) {
-        pass_row(self, input, out)
+    /// diagonals) to `out` (`[x][K]`, u16); `p2` holds the maps of `input` ([`P2Maps::of`]).
+    pub fn row(&mut self, input: &PassInput, p2: &P2Maps, out: &mut [u16]) {
+        pass_row(self, input, p2, out)
     }
 }
 
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
-fn pass_row(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
-    pass_row_body(st, input, out)
+fn pass_row(st: &mut PassState, input: &PassInput, p2: &P2Maps, out: &mut [u16]) {
+    pass_row_body(st, input, p2, out)
 }
 
 #[inline(always)]
-fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
+fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut [u16]) {
     let PassInput {
         cost,
         off,
@@ -579,20 +688,19 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
     let orow = &mut out[..w * K];
     #[cfg(target_arch = "x86_64")]
     if avx2 {
-        let row = if diagonals {
-            row_avx2::<true>
-        } else {
-            row_avx2::<false>
+        let row = match (diagonals, ys == 0) {
+            (true, false) => row_avx2::<true, false>,
+            (true, true) => row_avx2::<true, true>,
+            (false, false) => row_avx2::<false, false>,
+            (false, true) => row_avx2::<false, true>,
         };
         // SAFETY: only with AVX2, which the CPU reports.
         unsafe {
             row(
-                ys == 0,
                 forward,
                 crow,
                 (o, op),
-                (g, gp),
-                &lut,
+                maps.rows(y, forward),
                 p1,
                 [pv, pa, pb],
                 [pv_min, pa_min, pb_min],
@@ -694,9 +802,10 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, out: &mut [u16]) {
 pub fn pass(input: &PassInput, forward: bool, out: &mut [u16]) {
     let Dims { w, h, .. } = input.dims;
     let mut st = PassState::new(w, input.pen, forward);
+    let p2 = P2Maps::of(input);
     for _ in 0..h {
         let y = st.next_row(h);
-        st.row(input, &mut out[y * w * K..(y + 1) * w * K]);
+        st.row(input, &p2, &mut out[y * w * K..(y + 1) * w * K]);
     }
 }
 
@@ -714,23 +823,31 @@ pub fn aggregate_wta(
     vol: &mut Vec<u16>,
     out: &mut crate::post::Wta,
 ) {
-    let mut states = None;
-    aggregate_wta_with(input, uniqueness, vol, out, &mut states);
+    aggregate_wta_with(input, uniqueness, vol, out, &mut PassMemory::default());
 }
 
-/// [`aggregate_wta`] with the two pass states kept in `states` between calls (their rows are
-/// about 0.6 MB each at 640 columns).
+/// What [`aggregate_wta_with`] keeps between calls: the two pass states (their rows are about
+/// 0.6 MB each at 640 columns) and the P2 maps.
+#[derive(Debug, Clone, Default)]
+pub struct PassMemory {
+    states: Option<Box<[PassState; 2]>>,
+    p2: P2Maps,
+}
+
+/// [`aggregate_wta`] with its working memory kept in `mem` between calls.
 pub fn aggregate_wta_with(
     input: &PassInput,
     uniqueness: f32,
     vol: &mut Vec<u16>,
     out: &mut crate::post::Wta,
-    states: &mut Option<Box<[PassState; 2]>>,
+    mem: &mut PassMemory,
 ) {
     let Dims { w, h, .. } = input.dims;
     let row = w * K;
     vol.resize(h * row, 0);
-    let st = states.get_or_insert_with(|| {
+    mem.p2.compute(input);
+    let p2 = &mem.p2;
+    let st = mem.states.get_or_insert_with(|| {
         Box::new([
             PassState::new(w, input.pen, true),
             PassState::new(w, input.pen, false),
@@ -749,12 +866,12 @@ pub fn aggregate_wta_with(
     let (m_top, m_bottom) = out.margin.split_at_mut(mid * w);
     // Phase 1: rows 0 .. mid forward, h − 1 down to mid backward, sums stored.
     rayon::join(
-        || store_rows(st_f, input, v_top, 0, mid),
-        || store_rows(st_b, input, v_bottom, mid, h - mid),
+        || store_rows(st_f, input, p2, v_top, 0, mid),
+        || store_rows(st_b, input, p2, v_bottom, mid, h - mid),
     );
     // Phase 2: each pass through the other half, adding the other's sums.
     let finish = |st: &mut PassState, other: &[u16], base: usize, n, outs| {
-        finish_rows(st, input, uniqueness, (other, base), n, outs)
+        finish_rows(st, input, p2, uniqueness, (other, base), n, outs)
     };
     rayon::join(
         || finish(st_f, v_bottom, mid, h - mid, (l_bottom, r_bottom, m_bottom)),
@@ -763,12 +880,19 @@ pub fn aggregate_wta_with(
 }
 
 /// The next `n` rows of `st`'s pass, their sums into `vol`, which holds rows `base ..`.
-fn store_rows(st: &mut PassState, input: &PassInput, vol: &mut [u16], base: usize, n: usize) {
+fn store_rows(
+    st: &mut PassState,
+    input: &PassInput,
+    p2: &P2Maps,
+    vol: &mut [u16],
+    base: usize,
+    n: usize,
+) {
     let Dims { w, h, .. } = input.dims;
     let row = w * K;
     for _ in 0..n {
         let y = st.next_row(h) - base;
-        st.row(input, &mut vol[y * row..(y + 1) * row]);
+        st.row(input, p2, &mut vol[y * row..(y + 1) * row]);
     }
 }
 
@@ -778,6 +902,7 @@ fn store_rows(st: &mut PassState, input: &PassInput, vol: &mut [u16], base: usiz
 fn finish_rows(
     st: &mut PassState,
     input: &PassInput,
+    p2: &P2Maps,
     uniqueness: f32,
     (other, base): (&[u16], usize),
     n: usize,
@@ -788,7 +913,7 @@ fn finish_rows(
     let mut local = vec![0u16; row];
     for _ in 0..n {
         let y = st.next_row(h);
-        st.row(input, &mut local);
+        st.row(input, p2, &mut local);
         let (r, o) = ((y - base) * w..(y - base + 1) * w, (y - base) * row);
         wta_row(
             &local,
@@ -1397,12 +1522,13 @@ mod tests {
             diagonals,
         };
         let mut sums = Vec::new();
+        let p2 = P2Maps::of(&input);
         for forward in [true, false] {
             let (mut a, mut b) = (vec![0u16; w * h * K], vec![0u16; w * h * K]);
             let mut st = PassState::with_kernels(w, pen, forward, false);
             for _ in 0..h {
                 let y = st.next_row(h);
-                st.row(&input, &mut a[y * w * K..(y + 1) * w * K]);
+                st.row(&input, &p2, &mut a[y * w * K..(y + 1) * w * K]);
             }
             pass(&input, forward, &mut b);
             assert_eq!(a, b);
@@ -1494,6 +1620,7 @@ mod tests {
                     }
                 }
             }
+            let p2 = P2Maps::of(&input);
             for avx2 in [false, true] {
                 #[cfg(target_arch = "x86_64")]
                 let avx2 = avx2 && std::arch::is_x86_feature_detected!("avx2");
@@ -1503,7 +1630,7 @@ mod tests {
                 let mut st = PassState::with_kernels(w, pen, forward, avx2);
                 for _ in 0..h {
                     let y = st.next_row(h);
-                    st.row(&input, &mut got[y * w * K..(y + 1) * w * K]);
+                    st.row(&input, &p2, &mut got[y * w * K..(y + 1) * w * K]);
                 }
                 assert_eq!(got, want, "forward {forward}, AVX2 {avx2}");
             }

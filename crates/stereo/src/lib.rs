@@ -290,8 +290,8 @@ pub struct Matcher {
     wta: post::Wta,
     /// Band offsets (coarse to fine).
     offsets: Vec<u16>,
-    /// The banded passes' states, kept between calls.
-    pass_states: Option<Box<[band::PassState; 2]>>,
+    /// The banded passes' states and P2 maps, kept between calls.
+    pass_memory: band::PassMemory,
     /// Working copies of the map and the occlusion mask.
     disp: Vec<f32>,
     occluded: Vec<bool>,
@@ -317,7 +317,7 @@ impl Matcher {
             bwd: Vec::new(),
             wta: post::Wta::default(),
             offsets: Vec::new(),
-            pass_states: None,
+            pass_memory: band::PassMemory::default(),
             disp: Vec::new(),
             occluded: Vec::new(),
             smoothed: Vec::new(),
@@ -427,7 +427,7 @@ impl Matcher {
                 cfg.uniqueness,
                 &mut self.fwd,
                 &mut self.wta,
-                &mut self.pass_states,
+                &mut self.pass_memory,
             );
         } else {
             sgm::aggregate_into(
