@@ -258,10 +258,12 @@ pub fn run() -> anyhow::Result<ExitCode> {
                 );
                 let f = |v: Option<f64>| v.map_or("-".into(), |b| format!("{b:.4}"));
                 println!(
-                    "loss {:.4} (predict-the-mean baseline {}, best constant for these maps {})",
+                    "loss {:.4} (predict-the-mean baseline {}, best constant for these maps {}; \
+                     on the mirrored maps {:.4})",
                     m.loss,
                     f(r.mean_baseline_loss),
-                    f(r.best_constant_loss)
+                    f(r.best_constant_loss),
+                    m.mirror_loss
                 );
                 println!(
                     "count accuracy {:.3}  slot IoU {:.3}  order failures {:.3}  waypoint success {:.3}  mirror IoU {:.3} (unmirrored {:.3})",

@@ -10,7 +10,7 @@ use burn::prelude::*;
 use deepfly_core::augment::mirror_boxes;
 use deepfly_core::boxes::NavBox;
 use deepfly_core::dataset::Dataset;
-use deepfly_core::target::{TARGET_LEN, decode};
+use deepfly_core::target::{TARGET_LEN, decode, encode};
 use deepfly_core::waypoint::{Waypoint, choose_waypoint};
 use serde::Serialize;
 
@@ -34,8 +34,15 @@ pub struct EvalStats {
     pub mirror_iou: f64,
     /// The same against the prediction as it is, not mirrored back: a network blind to its
     /// input scores 1 here and an equivariant one scores below `mirror_iou` (scenes are not
-    /// symmetric), so `mirror_iou > mirror_iou_unmirrored` is the equivariance check.
+    /// symmetric). Both depend on the decoding threshold: a slot decoded in one prediction
+    /// and not in the other scores 0, so a network that did learn mirrored maps can still
+    /// score `mirror_iou` below this (measured in `tests/fit.rs`); `mirror_loss` does not.
     pub mirror_iou_unmirrored: f64,
+    /// The loss of the prediction on the mirrored map against the mirrored labels (boxes
+    /// head): the same as `loss` for a network that learnt mirrored maps as well as the maps
+    /// (what training with mirroring asks of it), higher for one that learnt a side. Unlike
+    /// the IoUs it does not depend on the decoding threshold.
+    pub mirror_loss: f64,
 }
 
 /// One map's prediction, for galleries.
@@ -95,6 +102,24 @@ pub fn evaluate(
         let out = net.forward(input);
         let l = loss(cfg.model.head, out.clone(), &b, device).into_scalar::<f32>() as f64;
         s.loss += l * b.n as f64;
+        if let Some(m) = &mirrored_out {
+            // The mirrored labels as targets (deepfly-core's mirror and encoding).
+            let mut targets = Vec::with_capacity(b.n * TARGET_LEN);
+            for id in chunk {
+                let boxes = &ds.sample(id).expect("listed").label.boxes;
+                let t = encode(&mirror_boxes(boxes, frame.width), frame, cfg.target.units)
+                    .map_err(|e| anyhow::anyhow!("sample {id}: {e}"))?;
+                targets.extend_from_slice(&t);
+            }
+            let mb = Batch {
+                input: Vec::new(),
+                targets,
+                counts: b.counts.clone(),
+                n: b.n,
+            };
+            let l = loss(cfg.model.head, m.clone(), &mb, device).into_scalar::<f32>() as f64;
+            s.mirror_loss += l * b.n as f64;
+        }
         let values: Vec<f32> = out
             .into_data()
             .try_to_vec::<f32>()
@@ -172,6 +197,7 @@ pub fn evaluate(
     s.waypoint_success /= n;
     s.mirror_iou /= n;
     s.mirror_iou_unmirrored /= n;
+    s.mirror_loss /= n;
     s.slot_iou = if iou_n > 0 {
         iou_sum / iou_n as f64
     } else {

@@ -1,4 +1,5 @@
-//! dftrain fit end to end on the small config: learning is real (overfitting a dozen maps),
+//! dftrain fit end to end on the small config: learning is real (overfitting a dozen maps;
+//! with mirroring, their mirror images too),
 //! a resumed run continues where it stopped, bad input is a clear error.
 
 use deepfly_core::dataset::{Dataset, DatasetWriter, Provenance};
@@ -51,26 +52,37 @@ fn config(root: &Path, ds: &Path, edits: &[(&str, &str)]) -> PathBuf {
     p
 }
 
-/// Overfitting 12 maps without augmentation (and without weight decay or a rate step) drives
-/// the training loss near zero: the network, the loss and the optimiser really learn.
-#[test]
-fn overfits_a_dozen_maps() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = subset(dir.path(), 14);
+/// The small config fitted to the dozen training maps of a 14-map subset: one batch holds
+/// them all, no smoothing, no weight decay, no rate step; mirrored at random with
+/// probability `mirror`. Returns the run folder, the fit's report, and `dftrain eval` of its
+/// last checkpoint on those maps with the best constant's loss for them.
+fn fit_a_dozen(
+    dir: &Path,
+    mirror: &str,
+    iterations: usize,
+) -> (
+    PathBuf,
+    deepfly_train::fit::FitReport,
+    deepfly_train::eval::EvalStats,
+    f64,
+) {
+    let ds = subset(dir, 14);
+    let iterations = format!("iterations = {iterations}");
+    let mirror = format!("mirror_probability = {mirror}");
     let cfg = config(
-        dir.path(),
+        dir,
         &ds,
         &[
-            ("iterations = 300", "iterations = 400"),
+            ("iterations = 300", &iterations),
             ("batch = 6", "batch = 12"),
             ("base_lr = 0.01", "base_lr = 0.003"),
-            ("mirror_probability = 0.5", "mirror_probability = 0.0"),
+            ("mirror_probability = 0.5", &mirror),
             ("smooth_probability = 0.5", "smooth_probability = 0.0"),
             ("step = 200", "step = 1000"),
             ("weight_decay = 0.0001", "weight_decay = 0.0"),
         ],
     );
-    let run = dir.path().join("run");
+    let run = dir.join("run");
     let r = fit(&FitArgs {
         config: Some(&cfg),
         run: &run,
@@ -78,6 +90,24 @@ fn overfits_a_dozen_maps() {
         stop_at: None,
     })
     .unwrap();
+    let e = deepfly_train::export::eval(
+        &run,
+        None,
+        Some("train"),
+        deepfly_train::export::Which::Last,
+        None,
+    )
+    .unwrap();
+    let constant = e.best_constant_loss.unwrap();
+    (run, r, e.model, constant)
+}
+
+/// Overfitting 12 maps without augmentation (and without weight decay or a rate step) drives
+/// the training loss near zero: the network, the loss and the optimiser really learn.
+#[test]
+fn overfits_a_dozen_maps() {
+    let dir = tempfile::tempdir().unwrap();
+    let (run, r, m, constant) = fit_a_dozen(dir.path(), "0.0", 400);
     let (first, last) = (r.first_loss.unwrap(), r.last_loss.unwrap());
     // The last loss within 2 % of the first (5.5 from the He-initialised network). One batch
     // holds the dozen maps, so batch norm's statistics are the same at every step and this is
@@ -95,6 +125,52 @@ fn overfits_a_dozen_maps() {
         (png.width(), png.height()),
         deepfly_train::plot::SIZE,
         "curves.png"
+    );
+    // Never shown a mirrored map, the network has learnt these maps as they are, and the
+    // mirrored ones worse than a constant would: the control for
+    // `mirroring_teaches_mirrored_maps` (measured: 0.014 on the maps and 0.54 on their mirror
+    // images, 0.031 and 1.01 in another run; best constant 0.24).
+    eprintln!(
+        "without mirroring: loss {:.4} on the maps, {:.4} on their mirror images (best constant {constant:.4})",
+        m.loss, m.mirror_loss
+    );
+    assert!(
+        m.mirror_loss > constant && m.mirror_loss > 10.0 * m.loss,
+        "loss {} on the maps, {} on their mirror images, best constant {constant}",
+        m.loss,
+        m.mirror_loss
+    );
+}
+
+/// Training with mirroring (§4.3) teaches the network mirrored maps: fitted to a dozen maps,
+/// each drawn mirrored or not at random, it predicts the mirrored labels of the mirrored maps
+/// as well as the labels of the maps (`mirror_loss` of `dftrain eval` against `loss`, both far
+/// below the best constant), where the same run without mirroring does worse on them than a
+/// constant (`overfits_a_dozen_maps`). With both errors small, the prediction on a mirrored
+/// map is the mirror of the prediction on the map (each is close to the same mirrored labels).
+#[test]
+fn mirroring_teaches_mirrored_maps() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, _, m, constant) = fit_a_dozen(dir.path(), "0.5", 600);
+    eprintln!(
+        "loss {:.4} on the maps, {:.4} on their mirror images (best constant {constant:.4}); \
+         mirror IoU {:.3} (unmirrored {:.3})",
+        m.loss, m.mirror_loss, m.mirror_iou, m.mirror_iou_unmirrored
+    );
+    // Measured in four runs (600-700 steps; two fits at once in one process change the
+    // kernels' summation order, and so the path): 0.040 and 0.035, 0.0098 and 0.015, 0.038
+    // and 0.034, 0.045 and 0.037, against a best constant of 0.24 (the control: 0.54–1.01 on
+    // the mirror images). Near zero the ratio of the two is noisy, so each is also held
+    // against the constant. The decoded-box check fails here (mirror IoU 0.34–0.40 against
+    // 0.33–0.47 unmirrored at this config's 4 px threshold): one slot decoded in one
+    // prediction and not in the other scores 0 whatever the rest, so it measures the
+    // decoding as much as the network.
+    assert!(m.loss < 0.35 * constant, "loss {} vs {constant}", m.loss);
+    assert!(
+        m.mirror_loss < 0.35 * constant && m.mirror_loss < 3.0 * m.loss,
+        "loss {} on the maps, {} on their mirror images, best constant {constant}",
+        m.loss,
+        m.mirror_loss
     );
 }
 

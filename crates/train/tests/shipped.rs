@@ -2,12 +2,13 @@
 //! models/README.md) reads back into Burn and has learnt something real: on
 //! datasets/sample — 26 labelled maps of worlds it never saw (synth seed 8; it was trained
 //! on seed 11) — its loss is well below that of the best constant prediction for those very
-//! maps (their own mean target, computed here from the labels).
+//! maps (their own mean target, computed here from the labels) — and so it is on the mirror
+//! images of those maps.
 
 use burn::prelude::*;
-use deepfly_core::augment::Augmentation;
+use deepfly_core::augment::{Augmentation, mirror_boxes};
 use deepfly_core::dataset::Dataset;
-use deepfly_core::target::{TARGET_LEN, decode};
+use deepfly_core::target::{TARGET_LEN, decode, encode};
 use deepfly_core::waypoint::{Waypoint, choose_waypoint};
 use deepfly_train::eval::evaluate;
 use deepfly_train::export::import;
@@ -19,6 +20,29 @@ fn repo() -> PathBuf {
         .join("../..")
         .canonicalize()
         .unwrap()
+}
+
+/// The best constant prediction for `targets` (their mean) and its loss, Σ(t − mean)² / 2 per
+/// map.
+fn best_constant(targets: &[[f32; TARGET_LEN]]) -> ([f64; TARGET_LEN], f64) {
+    let mut mean = [0f64; TARGET_LEN];
+    for t in targets {
+        for (m, &v) in mean.iter_mut().zip(t) {
+            *m += v as f64 / targets.len() as f64;
+        }
+    }
+    let loss = targets
+        .iter()
+        .map(|t| {
+            t.iter()
+                .zip(&mean)
+                .map(|(&v, m)| (v as f64 - m).powi(2))
+                .sum::<f64>()
+                / 2.0
+        })
+        .sum::<f64>()
+        / targets.len() as f64;
+    (mean, loss)
 }
 
 #[test]
@@ -51,27 +75,29 @@ fn shipped_model_beats_every_constant_on_unseen_maps() {
                 .target
         })
         .collect();
-    let mut mean = [0f64; TARGET_LEN];
-    for t in &targets {
-        for (m, &v) in mean.iter_mut().zip(t) {
-            *m += v as f64 / targets.len() as f64;
-        }
-    }
-    let constant_loss = targets
-        .iter()
-        .map(|t| {
-            t.iter()
-                .zip(&mean)
-                .map(|(&v, m)| (v as f64 - m).powi(2))
-                .sum::<f64>()
-                / 2.0
-        })
-        .sum::<f64>()
-        / targets.len() as f64;
+    let (mean, constant_loss) = best_constant(&targets);
     // Measured: 0.202 against 0.370 (models/README.md).
     assert!(
         stats.loss < 0.8 * constant_loss,
         "loss {} vs best constant {constant_loss}",
+        stats.loss
+    );
+    // The mirror images of the same maps, against their mirrored labels (training mirrored
+    // half its maps, §4.3): as well predicted, and as far below their own best constant.
+    let frame = ds.size();
+    let mirrored: Vec<[f32; TARGET_LEN]> = ids
+        .iter()
+        .map(|id| {
+            let boxes = &ds.sample(id).expect("listed").label.boxes;
+            encode(&mirror_boxes(boxes, frame.width), frame, cfg.target.units).unwrap()
+        })
+        .collect();
+    let (_, mirrored_constant) = best_constant(&mirrored);
+    // Measured: 0.190 against 0.370.
+    assert!(
+        stats.mirror_loss < 0.8 * mirrored_constant && stats.mirror_loss < 1.2 * stats.loss,
+        "on the mirror images: loss {} vs best constant {mirrored_constant} (maps: {})",
+        stats.mirror_loss,
         stats.loss
     );
 
