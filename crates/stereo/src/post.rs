@@ -953,12 +953,16 @@ fn median9_lanes<const L: usize>(mut p: [[f32; L]; 9]) -> [f32; L] {
 pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32, out: &mut [f32]) {
     // Working memory kept per thread (fresh memory would be page-faulted in every call).
     thread_local! {
-        static KEYS: std::cell::RefCell<(Vec<u32>, Vec<u32>)> =
-            const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+        static KEYS: std::cell::RefCell<(Vec<u32>, Vec<u32>, Vec<u32>)> =
+            const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
     }
     let top = disp.iter().copied().fold(0.0f32, f32::max);
     let scale = (65535.0 / (top + 1.0)).floor().max(1.0);
-    crate::with_scratch(&KEYS, |(dq, tmp)| {
+    // A tap's weight depends only on the two pixels, either way round, so each pair's is
+    // computed once for the two pixels that see each other (four offsets, not eight, per
+    // pass); the centre tap's is the same everywhere.
+    let centre = vec![wm_weight(0, 0, sigma); w];
+    crate::with_scratch(&KEYS, |(dq, tmp, vw)| {
         // Fixed-point disparity, shifted into the key's high half.
         dq.clear();
         dq.par_extend(
@@ -973,8 +977,9 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
         let tmp = &mut tmp[..w * h];
         // Horizontal: rows are padded by edge replication so every pixel has 9 taps.
         tmp.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
-            let mut d = Vec::with_capacity(w + 8);
-            let mut g = Vec::with_capacity(w + 8);
+            let n = w + 8;
+            let mut d = Vec::with_capacity(n);
+            let mut g = Vec::with_capacity(n);
             let (dr, gr) = (&dq[y * w..(y + 1) * w], &img[y * w..(y + 1) * w]);
             d.extend(std::iter::repeat_n(dr[0], 4));
             d.extend_from_slice(dr);
@@ -982,18 +987,50 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
             g.extend(std::iter::repeat_n(gr[0], 4));
             g.extend_from_slice(gr);
             g.extend(std::iter::repeat_n(gr[w - 1], 4));
+            // pairs[o − 1][j]: the weight between padded columns j and j + o.
+            let mut pairs = vec![0u32; 4 * n];
+            for (o, p) in (1..=4).zip(pairs.chunks_exact_mut(n)) {
+                pair_weights(&g[..n - o], &g[o..], sigma, &mut p[..n - o]);
+            }
             let dt: [&[u32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
-            let gt: [&[u8]; 9] = std::array::from_fn(|k| &g[k..k + w]);
-            wm_row(dt, gt, gr, sigma, orow);
+            let wt = tap_weights(&pairs, n, 4, &centre);
+            wm_row(dt, wt, orow);
         });
-        // Vertical, on the horizontal result (rows clamped at the image edges).
+        // Vertical, on the horizontal result (rows clamped at the image edges). The weights
+        // between padded rows j and j + o (row j standing for image row j − 4, clamped), for
+        // o = 1 ..= 4: `vw[(o − 1) · (h + 8) · w + j · w ..]`.
         let tmp: &[u32] = tmp;
+        let n = h + 8;
+        let row = |j: usize| {
+            let r = j.saturating_sub(4).min(h - 1);
+            &img[r * w..(r + 1) * w]
+        };
+        if vw.len() < 4 * n * w {
+            vw.resize(4 * n * w, 0);
+        }
+        let vw = &mut vw[..4 * n * w];
+        vw.par_chunks_mut(w).enumerate().for_each(|(i, out)| {
+            let (o, j) = (i / n + 1, i % n);
+            if j + o < n {
+                pair_weights(row(j), row(j + o), sigma, out);
+            }
+        });
+        let vw: &[u32] = vw;
         out.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
             let rows: [usize; 9] = std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
             let dt: [&[u32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
-            let gt: [&[u8]; 9] = std::array::from_fn(|k| &img[rows[k] * w..(rows[k] + 1) * w]);
+            // Tap k of output row y pairs padded rows y + 4 and y + k.
+            let wt: [&[u32]; 9] = std::array::from_fn(|k| {
+                let j =
+                    |o: usize, at: usize| &vw[((o - 1) * n + at) * w..((o - 1) * n + at + 1) * w];
+                match k.cmp(&4) {
+                    std::cmp::Ordering::Less => j(4 - k, y + k),
+                    std::cmp::Ordering::Equal => &centre[..],
+                    std::cmp::Ordering::Greater => j(k - 4, y + 4),
+                }
+            });
             let mut keys = vec![0u32; w];
-            wm_row(dt, gt, &img[y * w..(y + 1) * w], sigma, &mut keys);
+            wm_row(dt, wt, &mut keys);
             for (o, k) in orow.iter_mut().zip(keys) {
                 *o = (k >> 16) as f32 / scale;
             }
@@ -1001,42 +1038,65 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     });
 }
 
-/// One row of the 9-tap weighted median: `dt[k][x]` is tap k's disparity key (high half) for
-/// pixel x and `gt[k][x]` its intensity, `g[x]` the pixel's own; writes the median's key. The
-/// weight, 65535 / (1 + (ΔI/σ)²) truncated, is computed in f32 lanes.
+/// The nine taps' weights of a padded row's pixels, indexed by unpadded column: `pairs[(o −
+/// 1) · n + j]` is the weight between padded positions j and j + o, and pixel x sits at
+/// x + `pad`; tap k looks `k − pad` away.
+fn tap_weights<'a>(pairs: &'a [u32], n: usize, pad: usize, centre: &'a [u32]) -> [&'a [u32]; 9] {
+    let w = centre.len();
+    std::array::from_fn(|k| {
+        let at = |o: usize, j: usize| &pairs[(o - 1) * n + j..(o - 1) * n + j + w];
+        match k.cmp(&pad) {
+            // Looking back o: the pair (x + pad − o, x + pad).
+            std::cmp::Ordering::Less => at(pad - k, k),
+            std::cmp::Ordering::Equal => centre,
+            std::cmp::Ordering::Greater => at(k - pad, pad),
+        }
+    })
+}
+
+/// A tap's weight, 65535 / (1 + (ΔI/σ)²) truncated (a NaN from σ = 0 gives 0).
+#[inline(always)]
+fn wm_weight(a: u8, b: u8, sigma: f32) -> u32 {
+    let t = a.abs_diff(b) as f32 / sigma;
+    let v = 65535.0 / (1.0 + t * t);
+    // SAFETY: after max/min (which also map NaN to 0) v is in [0, 65535], so the conversion
+    // is an exact truncation. `as` would saturate lane by lane and stop the loop vectorising.
+    #[allow(clippy::manual_clamp)] // clamp would keep a NaN (from sigma 0), max maps it to 0
+    unsafe {
+        v.max(0.0).min(65535.0).to_int_unchecked::<i32>() as u32
+    }
+}
+
+/// `out[i]` = the weight between `a[i]` and `b[i]`, in f32 lanes.
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
-fn wm_row(dt: [&[u32]; 9], gt: [&[u8]; 9], g: &[u8], sigma: f32, orow: &mut [u32]) {
+fn pair_weights(a: &[u8], b: &[u8], sigma: f32, out: &mut [u32]) {
+    for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+        *o = wm_weight(a, b, sigma);
+    }
+}
+
+/// One row of the 9-tap weighted median: `dt[k][x]` is tap k's disparity key (high half) for
+/// pixel x and `wt[k][x]` its weight; writes the median's key.
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn wm_row(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
     const L: usize = 8;
     let w = orow.len();
-    assert!(g.len() == w && dt.iter().all(|t| t.len() == w) && gt.iter().all(|t| t.len() == w));
-    let weight = |a: u8, b: u8| -> u32 {
-        let t = a.abs_diff(b) as f32 / sigma;
-        let v = 65535.0 / (1.0 + t * t);
-        // SAFETY: after max/min (which also map NaN to 0) v is in [0, 65535], so the
-        // conversion is an exact truncation. `as` would saturate lane by lane and stop this
-        // loop vectorising.
-        #[allow(clippy::manual_clamp)] // clamp would keep a NaN (from sigma 0), max maps it to 0
-        unsafe {
-            v.max(0.0).min(65535.0).to_int_unchecked::<i32>() as u32
-        }
-    };
+    assert!(dt.iter().all(|t| t.len() == w) && wt.iter().all(|t| t.len() == w));
     let mut x = 0;
     while x + L <= w {
         let mut keys = [[0u32; L]; 9];
-        let gx: &[u8; L] = g[x..x + L].try_into().expect("L values");
         for k in 0..9 {
             let dk: &[u32; L] = dt[k][x..x + L].try_into().expect("L values");
-            let gk: &[u8; L] = gt[k][x..x + L].try_into().expect("L values");
+            let wk: &[u32; L] = wt[k][x..x + L].try_into().expect("L values");
             for l in 0..L {
-                keys[k][l] = (dk[l] & 0xFFFF_0000) | weight(gx[l], gk[l]);
+                keys[k][l] = (dk[l] & 0xFFFF_0000) | wk[l];
             }
         }
         orow[x..x + L].copy_from_slice(&weighted_median9_keys(keys));
         x += L;
     }
     for x in x..w {
-        let keys: [[u32; 1]; 9] =
-            std::array::from_fn(|k| [(dt[k][x] & 0xFFFF_0000) | weight(g[x], gt[k][x])]);
+        let keys: [[u32; 1]; 9] = std::array::from_fn(|k| [(dt[k][x] & 0xFFFF_0000) | wt[k][x]]);
         orow[x] = weighted_median9_keys(keys)[0];
     }
 }
