@@ -956,6 +956,9 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
         static KEYS: std::cell::RefCell<(Vec<u32>, Vec<u32>, Vec<u32>)> =
             const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
     }
+    if w == 0 || h == 0 {
+        return;
+    }
     let top = disp.iter().copied().fold(0.0f32, f32::max);
     let scale = (65535.0 / (top + 1.0)).floor().max(1.0);
     // A tap's weight depends only on the two pixels, either way round, so each pair's is
@@ -1613,6 +1616,76 @@ mod tests {
                 }
             }
             assert!(v.windows(2).all(|p| p[0] <= p[1]), "{bits:09b}");
+        }
+    }
+
+    /// The separable weighted median written out per pixel, as its doc defines it: each
+    /// pass takes, at every pixel, the 9 taps along its axis (edge pixels repeated), weighs
+    /// each by 65535 / (1 + (ΔI/σ)²) against the centre pixel's intensity, and keeps the
+    /// first value, in disparity order, whose cumulative weight reaches half the total.
+    fn weighted_median_by_definition(disp: &[f32], img: &[u8], w: usize, h: usize) -> Vec<f32> {
+        let sigma = 20.0;
+        let top = disp.iter().copied().fold(0.0f32, f32::max);
+        let scale = (65535.0 / (top + 1.0)).floor().max(1.0);
+        let q: Vec<u32> = disp
+            .iter()
+            .map(|&d| ((d.max(0.0) * scale + 0.5) as u32).min(65535))
+            .collect();
+        let pass = |q: &[u32], across: bool| -> Vec<u32> {
+            let mut out = vec![0; w * h];
+            for y in 0..h {
+                for x in 0..w {
+                    let at = |o: i32| {
+                        let (tx, ty) = if across {
+                            ((x as i32 + o).clamp(0, w as i32 - 1) as usize, y)
+                        } else {
+                            (x, (y as i32 + o).clamp(0, h as i32 - 1) as usize)
+                        };
+                        ty * w + tx
+                    };
+                    let mut taps: Vec<(u32, u32)> = (-4..=4)
+                        .map(|o| (q[at(o)], wm_weight(img[y * w + x], img[at(o)], sigma)))
+                        .collect();
+                    taps.sort();
+                    let total: u32 = taps.iter().map(|t| t.1).sum();
+                    let mut acc = 0;
+                    out[y * w + x] = taps[8].0;
+                    for t in &taps {
+                        acc += t.1;
+                        if 2 * acc >= total {
+                            out[y * w + x] = t.0;
+                            break;
+                        }
+                    }
+                }
+            }
+            out
+        };
+        let v = pass(&pass(&q, true), false);
+        v.iter().map(|&k| k as f32 / scale).collect()
+    }
+
+    #[test]
+    fn weighted_median_is_its_definition() {
+        // Random disparities and intensities on a map small enough that every pixel is near
+        // an edge of it, and one wider than a vector row.
+        let mut rng = 7u32;
+        let mut next = || {
+            rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            rng >> 16
+        };
+        for (w, h) in [(23, 17), (70, 9)] {
+            let img: Vec<u8> = (0..w * h).map(|_| (next() % 256) as u8).collect();
+            let disp: Vec<f32> = (0..w * h).map(|_| (next() % 4000) as f32 / 64.0).collect();
+            let mut got = vec![0.0; w * h];
+            weighted_median(&disp, &img, w, h, 20.0, &mut got);
+            let want = weighted_median_by_definition(&disp, &img, w, h);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{w}x{h}"
+            );
         }
     }
 
