@@ -996,7 +996,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
                 pair_weights(&g[..n - o], &g[o..], sigma, &mut p[..n - o]);
             }
             let dt: [&[u32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
-            let wt = tap_weights(&pairs, n, 4, &centre);
+            let wt = tap_weights(&centre, 0, |o, j| &pairs[(o - 1) * n + j..][..w]);
             wm_row(dt, wt, orow);
         });
         // Vertical, on the horizontal result (rows clamped at the image edges). The weights
@@ -1022,16 +1022,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
         out.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
             let rows: [usize; 9] = std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
             let dt: [&[u32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
-            // Tap k of output row y pairs padded rows y + 4 and y + k.
-            let wt: [&[u32]; 9] = std::array::from_fn(|k| {
-                let j =
-                    |o: usize, at: usize| &vw[((o - 1) * n + at) * w..((o - 1) * n + at + 1) * w];
-                match k.cmp(&4) {
-                    std::cmp::Ordering::Less => j(4 - k, y + k),
-                    std::cmp::Ordering::Equal => &centre[..],
-                    std::cmp::Ordering::Greater => j(k - 4, y + 4),
-                }
-            });
+            let wt = tap_weights(&centre, y, |o, j| &vw[((o - 1) * n + j) * w..][..w]);
             let mut keys = vec![0u32; w];
             wm_row(dt, wt, &mut keys);
             for (o, k) in orow.iter_mut().zip(keys) {
@@ -1041,19 +1032,20 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     });
 }
 
-/// The nine taps' weights of a padded row's pixels, indexed by unpadded column: `pairs[(o −
-/// 1) · n + j]` is the weight between padded positions j and j + o, and pixel x sits at
-/// x + `pad`; tap k looks `k − pad` away.
-fn tap_weights<'a>(pairs: &'a [u32], n: usize, pad: usize, centre: &'a [u32]) -> [&'a [u32]; 9] {
-    let w = centre.len();
-    std::array::from_fn(|k| {
-        let at = |o: usize, j: usize| &pairs[(o - 1) * n + j..(o - 1) * n + j + w];
-        match k.cmp(&pad) {
-            // Looking back o: the pair (x + pad − o, x + pad).
-            std::cmp::Ordering::Less => at(pad - k, k),
-            std::cmp::Ordering::Equal => centre,
-            std::cmp::Ordering::Greater => at(k - pad, pad),
-        }
+/// The nine taps' weights along a pass, in both passes: `pair(o, j)` is the weights between
+/// padded positions j and j + o (o = 1 ..= 4; positions padded by 4 at each end), and the
+/// pixels weighed sit at padded position `base + 4` (a row's columns: `pair` is indexed by
+/// column; the vertical pass: output row `base`). Tap k looks `k − 4` away, so it is the pair
+/// (base + k, base + 4) before the centre and (base + 4, base + k) after it.
+fn tap_weights<'a>(
+    centre: &'a [u32],
+    base: usize,
+    pair: impl Fn(usize, usize) -> &'a [u32],
+) -> [&'a [u32]; 9] {
+    std::array::from_fn(|k| match k.cmp(&4) {
+        std::cmp::Ordering::Less => pair(4 - k, base + k),
+        std::cmp::Ordering::Equal => centre,
+        std::cmp::Ordering::Greater => pair(k - 4, base + 4),
     })
 }
 
@@ -1643,8 +1635,13 @@ mod tests {
                         };
                         ty * w + tx
                     };
+                    // 65535 / (1 + (ΔI/σ)²), truncated, as the doc defines it.
+                    let weight = |a: u8, b: u8| {
+                        let t = a.abs_diff(b) as f32 / sigma;
+                        (65535.0 / (1.0 + t * t)) as u32
+                    };
                     let mut taps: Vec<(u32, u32)> = (-4..=4)
-                        .map(|o| (q[at(o)], wm_weight(img[y * w + x], img[at(o)], sigma)))
+                        .map(|o| (q[at(o)], weight(img[y * w + x], img[at(o)])))
                         .collect();
                     taps.sort();
                     let total: u32 = taps.iter().map(|t| t.1).sum();

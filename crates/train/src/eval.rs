@@ -30,7 +30,8 @@ pub struct EvalStats {
     /// Mirror equivariance (boxes head): mean slot-wise IoU between the prediction on the
     /// mirrored map and the mirrored prediction (both in left-to-right order; a slot filled in
     /// one and not the other scores 0, two empty predictions 1). Training mirrors maps
-    /// (§4.3), so a network that learnt the task, not the data set, scores near 1.
+    /// (§4.3); an exactly equivariant network would score 1, but near-misses in the
+    /// decoded count cost whole slots (see `mirror_iou_unmirrored`).
     pub mirror_iou: f64,
     /// The same against the prediction as it is, not mirrored back: a network blind to its
     /// input scores 1 here and an equivariant one scores below `mirror_iou` (scenes are not
