@@ -1,5 +1,11 @@
 //! A bounding volume hierarchy over a world's solids: binned surface-area-heuristic build,
-//! flattened depth-first, near child first traversal.
+//! flattened depth-first, near child first traversal; and, for tiles of primary rays, the
+//! solids a tile's frustum can see ([`Bvh::candidates`]).
+//!
+//! Every query returns the nearest hit, and of hits at exactly the same distance (coplanar
+//! faces: a door set in its wall) the solid of lowest index, whatever order the solids were
+//! tested in: what testing every solid in index order finds. The per-ray traversal and the
+//! tile lists therefore give the same pixels.
 
 use crate::geom::{Aabb, Hit, Ray, Shape};
 
@@ -87,34 +93,28 @@ impl Bvh {
         }
         let o = [ray.origin.x, ray.origin.y, ray.origin.z];
         let inv = [ray.inv.x, ray.inv.y, ray.inv.z];
-        let mut best: Option<(Hit, usize)> = None;
-        let mut t_best = t_max;
-        if let Some(h) = scratch.hint
-            && let Some(hit) = shapes[h].intersect(ray, t_best)
-        {
-            t_best = hit.t;
-            best = Some((hit, h));
+        let mut best = Nearest::new(t_max);
+        if let Some(h) = scratch.hint {
+            best.test(shapes, h, ray);
         }
         let stack = &mut scratch.stack;
         stack.clear();
         stack.push((0u32, 0f32));
         while let Some((ni, t_enter)) = stack.pop() {
-            if t_enter >= t_best {
+            // (Not `>=`: a solid of lower index may still tie at exactly `t`.)
+            if t_enter > best.t {
                 continue;
             }
             let n = &self.wide[ni as usize];
-            let (t0, mask) = enter4(n, &o, &inv, t_best);
-            // Leaves first (they shorten t_best)...
+            let (t0, mask) = enter4(n, &o, &inv, best.t);
+            // Leaves first (they shorten best.t)...
             let mut leaves = mask & n.leaf_bits;
             while leaves != 0 {
                 let lane = leaves.trailing_zeros() as usize;
                 leaves &= leaves - 1;
                 let s = n.child[lane] as usize;
                 for &p in &self.order[s..s + n.count[lane] as usize] {
-                    if let Some(h) = shapes[p as usize].intersect(ray, t_best) {
-                        t_best = h.t;
-                        best = Some((h, p as usize));
-                    }
+                    best.test(shapes, p as usize, ray);
                 }
             }
             // ...then inner children on the stack far to near, so the nearest comes next.
@@ -123,7 +123,7 @@ impl Bvh {
             while inner != 0 {
                 let lane = inner.trailing_zeros() as usize;
                 inner &= inner - 1;
-                if t0[lane] < t_best {
+                if t0[lane] <= best.t {
                     let item = (n.child[lane], t0[lane]);
                     // Insertion into the (at most four) new entries, farthest at the bottom.
                     let mut j = stack.len();
@@ -136,6 +136,90 @@ impl Bvh {
                 }
             }
         }
+        let best = best.hit;
+        scratch.hint = best.map(|b| b.1);
+        best
+    }
+
+    /// The solids that rays of the tile `f` can hit before `t_max`, into `out`, nearest
+    /// possible hit first (`Candidate::near`). Leaves whose box lies wholly outside one of
+    /// the frustum's planes, behind the camera or beyond `t_max` are left out; `stack` is
+    /// working memory.
+    pub fn candidates(
+        &self,
+        f: &Frustum,
+        t_max: f32,
+        out: &mut Vec<Candidate>,
+        stack: &mut Vec<u32>,
+    ) {
+        out.clear();
+        if self.wide.is_empty() {
+            return;
+        }
+        stack.clear();
+        stack.push(0);
+        while let Some(ni) = stack.pop() {
+            let n = &self.wide[ni as usize];
+            let (near, mut mask) = frustum4(n, f, t_max);
+            while mask != 0 {
+                let lane = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                if n.leaf_bits & (1 << lane) == 0 {
+                    stack.push(n.child[lane]);
+                    continue;
+                }
+                let s = n.child[lane] as usize;
+                for &p in &self.order[s..s + n.count[lane] as usize] {
+                    out.push(Candidate {
+                        min: [0, 1, 2].map(|a| n.min[a][lane]),
+                        max: [0, 1, 2].map(|a| n.max[a][lane]),
+                        near: near[lane],
+                        shape: p,
+                    });
+                }
+            }
+        }
+        out.sort_unstable_by(|a, b| a.near.total_cmp(&b.near).then(a.shape.cmp(&b.shape)));
+    }
+
+    /// The nearest hit of `ray` among `shapes` before `t_max` when the ray belongs to the
+    /// tile whose [`Bvh::candidates`] are `cands`: the same answer as
+    /// [`Bvh::intersect_with`], which `scratch.hint` serves the same way.
+    #[inline(always)]
+    pub fn intersect_candidates(
+        shapes: &[Shape],
+        cands: &[Candidate],
+        ray: &Ray,
+        t_max: f32,
+        scratch: &mut Scratch,
+    ) -> Option<(Hit, usize)> {
+        let mut best = Nearest::new(t_max);
+        if let Some(h) = scratch.hint {
+            best.test(shapes, h, ray);
+        }
+        let o = [ray.origin.x, ray.origin.y, ray.origin.z];
+        let inv = [ray.inv.x, ray.inv.y, ray.inv.z];
+        for c in cands {
+            if c.near > best.t {
+                break;
+            }
+            // The leaf's box first (as the traversal tests it): most of a tile's rays miss
+            // most of its solids.
+            let mut t0 = 0.0f32;
+            let mut t1 = best.t;
+            for a in 0..3 {
+                let ta = (c.min[a] - o[a]) * inv[a];
+                let tb = (c.max[a] - o[a]) * inv[a];
+                // NaN (0 · inf) goes to the first operand and is dropped, as in `enter4`.
+                let (lo, hi) = (if ta < tb { ta } else { tb }, if ta > tb { ta } else { tb });
+                t0 = if lo > t0 { lo } else { t0 };
+                t1 = if hi < t1 { hi } else { t1 };
+            }
+            if t0 <= t1 {
+                best.test(shapes, c.shape as usize, ray);
+            }
+        }
+        let best = best.hit;
         scratch.hint = best.map(|b| b.1);
         best
     }
@@ -161,6 +245,114 @@ impl Bvh {
             rec(&self.nodes, 0)
         }
     }
+}
+
+/// The nearest hit so far, with the lowest-index rule for exact ties.
+struct Nearest {
+    /// Distance to beat (a tie counts when the solid's index is below `tie`).
+    t: f32,
+    tie: usize,
+    hit: Option<(Hit, usize)>,
+}
+
+impl Nearest {
+    #[inline(always)]
+    fn new(t_max: f32) -> Self {
+        // Nothing hit yet: only hits strictly before t_max count.
+        Self {
+            t: t_max,
+            tie: 0,
+            hit: None,
+        }
+    }
+
+    /// Tests solid `i`.
+    #[inline(always)]
+    fn test(&mut self, shapes: &[Shape], i: usize, ray: &Ray) {
+        // The shape accepts t < limit: at most best.t for a lower index, below it otherwise.
+        let limit = if i < self.tie {
+            self.t.next_up()
+        } else {
+            self.t
+        };
+        if let Some(h) = shapes[i].intersect(ray, limit) {
+            self.t = h.t;
+            self.tie = i;
+            self.hit = Some((h, i));
+        }
+    }
+}
+
+/// A tile of primary rays `origin + t · dir` from one origin: every ray of it lies inside the
+/// four side planes through `origin` (a point p is inside when `n · (p − origin) >= 0` for
+/// each inward normal n), its directions have camera-frame z = 1, so that t is the depth
+/// `forward · (p − origin)`, and each world component of them lies in `dir_min ..= dir_max`.
+#[derive(Debug, Clone, Copy)]
+pub struct Frustum {
+    pub origin: [f32; 3],
+    pub planes: [[f32; 3]; 4],
+    /// The optical axis (unit).
+    pub forward: [f32; 3],
+    pub dir_min: [f32; 3],
+    pub dir_max: [f32; 3],
+}
+
+/// A solid a tile may see ([`Bvh::candidates`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate {
+    /// Its leaf's box (padded as the traversal's).
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+    /// No ray of the tile hits it before this distance: the box's nearest depth, less a
+    /// margin for rounding.
+    pub near: f32,
+    pub shape: u32,
+}
+
+/// For the four child boxes of a wide node: a lower bound of the depth at which a ray of `f`
+/// can meet each, and a bit mask of the lanes the frustum may see before `t_max`.
+// Lanes and axes index several arrays at once.
+#[allow(clippy::needless_range_loop)]
+#[inline]
+fn frustum4(n: &Wide, f: &Frustum, t_max: f32) -> ([f32; 4], u32) {
+    let o = &f.origin;
+    // n · (v − o) at the box corner v farthest along n (`pos`) or against it.
+    let extreme = |dir: &[f32; 3], pos: bool, l: usize| {
+        let mut s = 0.0f32;
+        for a in 0..3 {
+            let hi = (dir[a] >= 0.0) == pos;
+            let v = if hi { n.max[a][l] } else { n.min[a][l] };
+            s += dir[a] * (v - o[a]);
+        }
+        s
+    };
+    let mut near = [0.0f32; 4];
+    let mut mask = 0u32;
+    for l in 0..4 {
+        let mut seen = f.planes.iter().all(|p| extreme(p, true, l) >= 0.0);
+        let (z0, z1) = (extreme(&f.forward, false, l), extreme(&f.forward, true, l));
+        seen &= z1 >= 0.0;
+        // The slabs: a ray from outside slab a enters it at (face − o) / dir[a], which for
+        // the tile's directions is at least the value at the extreme dir[a] of the right
+        // sign; with none of that sign no ray of the tile gets in. A box along a corridor
+        // wall starts behind the camera (z0 < 0) but is far for most tiles.
+        let mut enter = z0;
+        for a in 0..3 {
+            let (lo, hi) = (n.min[a][l] - o[a], n.max[a][l] - o[a]);
+            if lo > 0.0 {
+                seen &= f.dir_max[a] > 0.0;
+                enter = enter.max(lo / f.dir_max[a]);
+            } else if hi < 0.0 {
+                seen &= f.dir_min[a] < 0.0;
+                enter = enter.max(hi / f.dir_min[a]);
+            }
+        }
+        // Rounding of the rays' directions and of the shapes' own tests: a relative 1e-4 is
+        // far more than either (about 1e-6).
+        near[l] = enter - 1e-4 * (1.0 + enter.abs());
+        mask |= ((seen && near[l] < t_max) as u32) << l;
+    }
+    (near, mask & n.valid_bits)
 }
 
 /// Entry distances into the four child boxes of a wide node within `[0, t_max)` and a bit
@@ -364,6 +556,36 @@ mod tests {
     use super::*;
     use crate::geom::V3;
     use rand::{Rng, SeedableRng};
+
+    /// Coplanar faces (a door set flush in its wall, a step against a landing) meet a ray at
+    /// exactly the same distance: the solid of lowest index wins, whichever the traversal
+    /// reaches first — here the hint (the previous ray's solid) is the other one.
+    #[test]
+    fn exact_ties_go_to_the_lowest_index() {
+        let wall = Shape::Cuboid {
+            min: [-3.0, 5.0, 0.0],
+            max: [3.0, 5.2, 3.0],
+        };
+        let door = Shape::Cuboid {
+            min: [-0.5, 5.0, 0.0],
+            max: [0.5, 5.1, 2.0],
+        };
+        let ray = Ray::new(V3::new(0.1, 0.0, 1.0), V3::new(0.0, 1.0, 0.02));
+        for shapes in [[wall, door], [door, wall]] {
+            let bvh = Bvh::build(&shapes);
+            for hint in [None, Some(0), Some(1)] {
+                let mut scratch = Scratch {
+                    hint,
+                    ..Scratch::default()
+                };
+                let (hit, i) = bvh
+                    .intersect_with(&shapes, &ray, 1e9, &mut scratch)
+                    .expect("the wall is ahead");
+                assert_eq!(i, 0, "hint {hint:?}");
+                assert_eq!(hit.t, 5.0);
+            }
+        }
+    }
 
     /// The hierarchy must find exactly what testing every shape finds.
     #[test]

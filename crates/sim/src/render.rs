@@ -1,5 +1,6 @@
 //! The camera and the ray caster: image, true depth and true disparity.
 
+use crate::bvh::Frustum;
 use crate::geom::{Ray, V3};
 use crate::world::World;
 use deepfly_core::FrameSize;
@@ -170,41 +171,15 @@ pub const FAR: f32 = 1.0e4;
 pub fn render(world: &World, camera: &Camera, lighting: Lighting, noise_seed: u64) -> Frame {
     let k = camera.intrinsics;
     let (w, h) = (k.size.width as usize, k.size.height as usize);
-    let rot = camera.pose.rotation().cast::<f32>();
-    let origin = camera.pose.position().cast::<f32>();
-    let sun = V3::from(world.sun);
-    let (gain, read_noise, shot) = lighting.sensor();
-    // Backlight: the sun low ahead of the camera, whatever the world says.
-    let (fwd, _, _) = camera.pose.axes();
-    let sun = if lighting == Lighting::Backlit && !world.env.indoor() {
-        let f = fwd.cast::<f32>();
-        V3::new(f.x, f.y, 0.25).normalize()
-    } else {
-        sun
-    };
-    let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+    let ctx = RowCtx::new(world, camera, lighting, noise_seed);
     let mut image = vec![0u8; w * h];
     let mut depth = vec![f32::INFINITY; w * h];
-    let ctx = RowCtx {
-        world,
-        rot,
-        origin,
-        sun,
-        gain,
-        read_noise,
-        shot,
-        lighting,
-        noise_seed,
-        fx,
-        fy,
-        cx,
-        cy,
-    };
+    // Bands of TILE rows in parallel, each in tiles of TILE x TILE pixels.
     image
-        .par_chunks_mut(w)
-        .zip(depth.par_chunks_mut(w))
+        .par_chunks_mut(w * TILE)
+        .zip(depth.par_chunks_mut(w * TILE))
         .enumerate()
-        .for_each(|(v, (irow, drow))| render_row(&ctx, v, irow, drow));
+        .for_each(|(b, (iband, dband))| render_band(&ctx, b * TILE, iband, dband));
     Frame {
         image: GrayImage::from_raw(w as u32, h as u32, image).expect("buffer sized w*h"),
         depth,
@@ -212,9 +187,10 @@ pub fn render(world: &World, camera: &Camera, lighting: Lighting, noise_seed: u6
     }
 }
 
-/// What every row of one render shares.
+/// What every pixel of one render shares.
 struct RowCtx<'a> {
     world: &'a World,
+    width: usize,
     rot: nalgebra::Matrix3<f32>,
     origin: V3,
     sun: V3,
@@ -229,15 +205,135 @@ struct RowCtx<'a> {
     cy: f32,
 }
 
-/// One image row. Compiled for AVX2/FMA (or SSE4.1) where the CPU has them, with the ray
-/// traversal inlined: wider registers for the 4-wide box tests and rounding instructions
-/// instead of libm calls. Rust never fuses a multiply and an add by itself, so every version
-/// computes bit-identical images.
+impl<'a> RowCtx<'a> {
+    fn new(world: &'a World, camera: &Camera, lighting: Lighting, noise_seed: u64) -> Self {
+        let k = camera.intrinsics;
+        let (gain, read_noise, shot) = lighting.sensor();
+        // Backlight: the sun low ahead of the camera, whatever the world says.
+        let (fwd, _, _) = camera.pose.axes();
+        let sun = if lighting == Lighting::Backlit && !world.env.indoor() {
+            let f = fwd.cast::<f32>();
+            V3::new(f.x, f.y, 0.25).normalize()
+        } else {
+            V3::from(world.sun)
+        };
+        Self {
+            world,
+            width: k.size.width as usize,
+            rot: camera.pose.rotation().cast::<f32>(),
+            origin: camera.pose.position().cast::<f32>(),
+            sun,
+            gain,
+            read_noise,
+            shot,
+            lighting,
+            noise_seed,
+            fx: k.fx as f32,
+            fy: k.fy as f32,
+            cx: k.cx as f32,
+            cy: k.cy as f32,
+        }
+    }
+}
+
+/// Side of the square tiles that share one list of candidate solids. Smaller tiles have
+/// shorter lists and cost more lists: 16 measured fastest of 8, 16 and 32.
+const TILE: usize = 16;
+
+/// One band of image rows from row `v0` on (`iband.len() / w` rows), tile by tile: each tile
+/// collects the solids its frustum can see once (`World::candidates`), nearest first, and
+/// its rays test only those, stopping at the first that cannot be nearer than the hit so far
+/// — primary rays of one tile are coherent, and a walk of the hierarchy per ray cost three
+/// quarters of the render in a forest. Compiled for AVX2/FMA (or SSE4.1) where the CPU has
+/// them, with the ray tests inlined. Rust never fuses a multiply and an add by itself, so
+/// every version computes bit-identical images.
 #[multiversion::multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
-fn render_row(ctx: &RowCtx, v: usize, irow: &mut [u8], drow: &mut [f32]) {
+fn render_band(ctx: &RowCtx, v0: usize, iband: &mut [u8], dband: &mut [f32]) {
+    let w = ctx.width;
+    let rows = iband.len() / w;
+    let mut scratch = crate::bvh::Scratch::default();
+    let (mut cands, mut stack) = (Vec::new(), Vec::new());
+    for u0 in (0..w).step_by(TILE) {
+        let u1 = (u0 + TILE).min(w);
+        ctx.world.candidates(
+            &ctx.frustum(u0, u1, v0, v0 + rows),
+            FAR,
+            &mut cands,
+            &mut stack,
+        );
+        for r in 0..rows {
+            let v = v0 + r;
+            let (row, col) = ctx.row_dirs(v);
+            for u in u0..u1 {
+                let dir = row + col * (u as f32 - ctx.cx);
+                let ray = Ray::new(ctx.origin, dir);
+                let hit = ctx.world.trace_candidates(&ray, FAR, &cands, &mut scratch);
+                let i = r * w + u;
+                iband[i] = shade(ctx, v * w + u, &ray, hit, &mut dband[i]);
+            }
+        }
+    }
+}
+
+impl RowCtx<'_> {
+    /// `dir(u) = row + col · (u − cx)` for the pixels of row `v`:
+    /// `R · ((u − cx)/fx, (v − cy)/fy, 1)`, the row's part once, then one column of R per
+    /// pixel.
+    #[inline(always)]
+    fn row_dirs(&self, v: usize) -> (V3, V3) {
+        let row = self.rot.column(1) * ((v as f32 - self.cy) / self.fy) + self.rot.column(2);
+        (row, self.rot.column(0) / self.fx)
+    }
+
+    /// The frustum of the pixels `u0 .. u1` x `v0 .. v1`, one pixel wider on every side than
+    /// their rays (rounding never puts a ray outside it).
+    fn frustum(&self, u0: usize, u1: usize, v0: usize, v1: usize) -> Frustum {
+        // Camera frame: a pixel's ray has x/z = (u − cx)/fx, y/z = (v − cy)/fy.
+        let xl = (u0 as f32 - 1.0 - self.cx) / self.fx;
+        let xr = (u1 as f32 - self.cx) / self.fx;
+        let yt = (v0 as f32 - 1.0 - self.cy) / self.fy;
+        let yb = (v1 as f32 - self.cy) / self.fy;
+        let world = |n: V3| {
+            let v = self.rot * n;
+            [v.x, v.y, v.z]
+        };
+        // Every ray direction is an affine blend of the four corners': its world components
+        // lie between theirs.
+        let corners =
+            [(xl, yt), (xr, yt), (xl, yb), (xr, yb)].map(|(x, y)| world(V3::new(x, y, 1.0)));
+        let (mut dir_min, mut dir_max) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for c in &corners {
+            for a in 0..3 {
+                dir_min[a] = dir_min[a].min(c[a]);
+                dir_max[a] = dir_max[a].max(c[a]);
+            }
+        }
+        Frustum {
+            dir_min,
+            dir_max,
+            origin: [self.origin.x, self.origin.y, self.origin.z],
+            planes: [
+                world(V3::new(1.0, 0.0, -xl)),
+                world(V3::new(-1.0, 0.0, xr)),
+                world(V3::new(0.0, 1.0, -yt)),
+                world(V3::new(0.0, -1.0, yb)),
+            ],
+            forward: world(V3::z()),
+        }
+    }
+}
+
+/// The grey level of pixel `index` (row-major) whose ray met `hit`, and its depth into
+/// `depth` (left alone for the sky).
+#[inline(always)]
+fn shade(
+    ctx: &RowCtx,
+    index: usize,
+    ray: &Ray,
+    hit: Option<crate::world::SurfaceHit>,
+    depth: &mut f32,
+) -> u8 {
     let RowCtx {
-        rot,
-        origin,
         sun,
         gain,
         read_noise,
@@ -245,58 +341,70 @@ fn render_row(ctx: &RowCtx, v: usize, irow: &mut [u8], drow: &mut [f32]) {
         lighting,
         noise_seed,
         fx,
-        fy,
-        cx,
-        cy,
         ..
     } = *ctx;
-    let w = irow.len();
-    let mut scratch = crate::bvh::Scratch::default();
-    // dir = R · ((u - cx)/fx, (v - cy)/fy, 1): the row's part once, then one column
-    // of R per pixel.
-    let row = rot.column(1) * ((v as f32 - cy) / fy) + rot.column(2);
-    let col = rot.column(0) / fx;
-    for u in 0..w {
-        let dir = row + col * (u as f32 - cx);
-        let ray = Ray::new(origin, dir);
-        let radiance = match ctx.world.trace_with(&ray, FAR, &mut scratch) {
-            Some(hit) => {
-                drow[u] = hit.t;
-                let p = ray.at(hit.t);
-                // Metres covered by one pixel at this distance.
-                // Slanted surfaces are blurred along one direction only; the
-                // geometric mean of the two footprints keeps them sharp enough.
-                let len = dir.norm();
-                let cos = (hit.normal.dot(&dir) / len).abs().max(0.05);
-                let footprint = hit.t * len / (fx * cos.sqrt());
-                let albedo =
-                    hit.material
-                        .reflectance_at(p, hit.normal, footprint, hit.pattern_offset);
-                let lambert = hit.normal.dot(&sun).max(0.0);
-                albedo * (ctx.world.ambient + (1.0 - ctx.world.ambient) * lambert)
-            }
-            None => {
-                let up = dir.z / dir.norm();
-                let s = ctx.world.sky.horizon
-                    + (ctx.world.sky.zenith - ctx.world.sky.horizon) * up.clamp(0.0, 1.0);
-                if lighting == Lighting::Backlit {
-                    // The sky around the sun clips.
-                    s * 2.5
-                } else {
-                    s
-                }
-            }
-        };
-        let mut signal = radiance * gain * 255.0;
-        if lighting == Lighting::Backlit {
-            // Veiling glare: light scattered in the lens from the sun's direction.
-            let c = (dir.normalize().dot(&sun)).max(0.0);
-            signal += 90.0 * c.powi(8) + 20.0;
+    let dir = ray.dir;
+    let radiance = match hit {
+        Some(hit) => {
+            *depth = hit.t;
+            let p = ray.at(hit.t);
+            // Metres covered by one pixel at this distance.
+            // Slanted surfaces are blurred along one direction only; the
+            // geometric mean of the two footprints keeps them sharp enough.
+            let len = dir.norm();
+            let cos = (hit.normal.dot(&dir) / len).abs().max(0.05);
+            let footprint = hit.t * len / (fx * cos.sqrt());
+            let albedo = hit
+                .material
+                .reflectance_at(p, hit.normal, footprint, hit.pattern_offset);
+            let lambert = hit.normal.dot(&sun).max(0.0);
+            albedo * (ctx.world.ambient + (1.0 - ctx.world.ambient) * lambert)
         }
-        let sigma = (read_noise * read_noise + shot * shot * signal.max(0.0)).sqrt();
-        let n = gaussian(noise_seed, (v * w + u) as u64);
-        // Round half up by truncation (no libm call); clamped first.
-        irow[u] = ((signal + sigma * n).clamp(0.0, 255.0) + 0.5) as u8;
+        None => {
+            let up = dir.z / dir.norm();
+            let s = ctx.world.sky.horizon
+                + (ctx.world.sky.zenith - ctx.world.sky.horizon) * up.clamp(0.0, 1.0);
+            if lighting == Lighting::Backlit {
+                // The sky around the sun clips.
+                s * 2.5
+            } else {
+                s
+            }
+        }
+    };
+    let mut signal = radiance * gain * 255.0;
+    if lighting == Lighting::Backlit {
+        // Veiling glare: light scattered in the lens from the sun's direction.
+        let c = (dir.normalize().dot(&sun)).max(0.0);
+        signal += 90.0 * c.powi(8) + 20.0;
+    }
+    let sigma = (read_noise * read_noise + shot * shot * signal.max(0.0)).sqrt();
+    let n = gaussian(noise_seed, index as u64);
+    // Round half up by truncation (no libm call); clamped first.
+    ((signal + sigma * n).clamp(0.0, 255.0) + 0.5) as u8
+}
+
+/// The same image one ray at a time through the hierarchy (the tiles' reference in tests).
+#[cfg(test)]
+fn render_per_ray(world: &World, camera: &Camera, lighting: Lighting, noise_seed: u64) -> Frame {
+    let ctx = RowCtx::new(world, camera, lighting, noise_seed);
+    let k = camera.intrinsics;
+    let (w, h) = (k.size.width as usize, k.size.height as usize);
+    let mut image = vec![0u8; w * h];
+    let mut depth = vec![f32::INFINITY; w * h];
+    let mut scratch = crate::bvh::Scratch::default();
+    for v in 0..h {
+        let (row, col) = ctx.row_dirs(v);
+        for u in 0..w {
+            let ray = Ray::new(ctx.origin, row + col * (u as f32 - ctx.cx));
+            let hit = world.trace_with(&ray, FAR, &mut scratch);
+            image[v * w + u] = shade(&ctx, v * w + u, &ray, hit, &mut depth[v * w + u]);
+        }
+    }
+    Frame {
+        image: GrayImage::from_raw(w as u32, h as u32, image).expect("buffer sized w*h"),
+        depth,
+        size: k.size,
     }
 }
 
@@ -321,6 +429,50 @@ fn splitmix(mut z: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The tiles' candidate lists must see exactly what a walk of the hierarchy per ray sees,
+    /// in every environment (stairs and corridors have coplanar faces: ties), from the start
+    /// and from the side, with every lighting — and so must a frame size that the tiles do
+    /// not divide.
+    #[test]
+    fn tiles_render_what_rays_through_the_hierarchy_see() {
+        let mut checked = 0;
+        for (i, env) in crate::Env::ALL.into_iter().enumerate() {
+            // Every other environment at an odd size: partial tiles on the right and at the
+            // bottom.
+            let k = if i % 2 == 0 {
+                Intrinsics::BEBOP1
+            } else {
+                Intrinsics::BEBOP1.scaled_to(FrameSize::new(203 + 8 * i as u32, 117))
+            };
+            let world = World::generate(env, 3 + i as u64);
+            let (p, yaw) = world.start;
+            for (j, (dx, dyaw)) in [(0.0, 0.0), (0.7, 0.6), (-0.4, -1.1)]
+                .into_iter()
+                .enumerate()
+            {
+                let mut pose = Pose::new([p[0] + dx, p[1] + 1.0, p[2]], yaw + dyaw);
+                pose.roll = 0.05 * j as f64;
+                let lighting = Lighting::ALL[(i + j) % 4];
+                let cam = Camera {
+                    intrinsics: k,
+                    pose,
+                };
+                let (a, b) = (
+                    render(&world, &cam, lighting, 9),
+                    render_per_ray(&world, &cam, lighting, 9),
+                );
+                assert_eq!(a.image, b.image, "{env:?} view {j}");
+                let bits = |f: &Frame| f.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&a), bits(&b), "{env:?} view {j}");
+                checked += a.depth.iter().filter(|d| d.is_finite()).count();
+            }
+        }
+        assert!(
+            checked > 2_000_000,
+            "most rays must hit something: {checked}"
+        );
+    }
 
     #[test]
     fn pose_axes_by_hand() {

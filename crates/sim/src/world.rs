@@ -2,7 +2,7 @@
 //! drone starts; and the seeded generators for the paper's environments (§5).
 
 use crate::SimError;
-use crate::bvh::{Bvh, Scratch};
+use crate::bvh::{Bvh, Candidate, Frustum, Scratch};
 use crate::geom::{Aabb, Hit, Ray, Shape, T_MIN, V3};
 use crate::texture::{Material, Texture, pattern_offset};
 use rand::{Rng, SeedableRng};
@@ -205,6 +205,42 @@ impl World {
     /// the solid the previous ray hit).
     #[inline(always)]
     pub fn trace_with(&self, ray: &Ray, t_max: f32, scratch: &mut Scratch) -> Option<SurfaceHit> {
+        let (best, t_best) = self.planes_hit(ray, t_max);
+        let solid = self.bvh.intersect_with(&self.shapes, ray, t_best, scratch);
+        self.surface(best, solid)
+    }
+
+    /// The solids a tile of primary rays can see before `t_max`, nearest first
+    /// ([`Bvh::candidates`]), for [`World::trace_candidates`].
+    pub fn candidates(
+        &self,
+        f: &Frustum,
+        t_max: f32,
+        out: &mut Vec<Candidate>,
+        stack: &mut Vec<u32>,
+    ) {
+        self.bvh.candidates(f, t_max, out, stack);
+    }
+
+    /// [`World::trace_with`] for a ray of the tile whose candidates are `cands`: the same
+    /// surface, found without walking the hierarchy.
+    #[inline(always)]
+    pub fn trace_candidates(
+        &self,
+        ray: &Ray,
+        t_max: f32,
+        cands: &[Candidate],
+        scratch: &mut Scratch,
+    ) -> Option<SurfaceHit> {
+        let (best, t_best) = self.planes_hit(ray, t_max);
+        let solid = Bvh::intersect_candidates(&self.shapes, cands, ray, t_best, scratch);
+        self.surface(best, solid)
+    }
+
+    /// The ground and the ceiling: what the ray meets first of them, and the distance the
+    /// solids have to beat (strictly: a solid level with the ground does not hide it).
+    #[inline(always)]
+    fn planes_hit(&self, ray: &Ray, t_max: f32) -> (Option<SurfaceHit>, f32) {
         let mut best: Option<SurfaceHit> = None;
         let mut t_best = t_max;
         if let Some(m) = self.ground
@@ -237,18 +273,26 @@ impl World {
                 });
             }
         }
-        if let Some((Hit { t, normal }, i)) =
-            self.bvh.intersect_with(&self.shapes, ray, t_best, scratch)
-        {
-            best = Some(SurfaceHit {
+        (best, t_best)
+    }
+
+    /// The surface seen: solid `i` if one was hit before the planes, else the planes' hit.
+    #[inline(always)]
+    fn surface(
+        &self,
+        planes: Option<SurfaceHit>,
+        solid: Option<(Hit, usize)>,
+    ) -> Option<SurfaceHit> {
+        match solid {
+            Some((Hit { t, normal }, i)) => Some(SurfaceHit {
                 t,
                 normal,
                 material: self.objects[i].material,
                 texture_seed: 3 + i as u32,
                 pattern_offset: self.offsets[i],
-            });
+            }),
+            None => planes,
         }
-        best
     }
 
     /// Distance from a point to the nearest surface (solids, ground, ceiling): the drone
