@@ -166,7 +166,6 @@ impl Tile {
 pub fn tiles() -> &'static [Tile; KINDS] {
     static T: OnceLock<[Tile; KINDS]> = OnceLock::new();
     T.get_or_init(|| {
-        use rayon::prelude::*;
         let kinds = [
             Texture::Plain,
             Texture::Noise,
@@ -178,7 +177,34 @@ pub fn tiles() -> &'static [Tile; KINDS] {
             Texture::Asphalt,
             Texture::Wood,
         ];
-        let v: Vec<Tile> = kinds.par_iter().map(|&k| Tile::new(pattern(k))).collect();
+        // Plain threads taking the next kind, not rayon's pool: renders ask for the tiles
+        // from pool threads, and a pool thread waiting for jobs of its own here may run one
+        // of those, which asks again (a re-entrant init: deadlock); pool threads blocked
+        // here while another thread initialises could never run that thread's jobs either.
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let mut made: Vec<(usize, Tile)> = std::thread::scope(|s| {
+            let workers: Vec<_> = (0..threads.min(KINDS))
+                .map(|_| {
+                    s.spawn(|| {
+                        let mut mine = Vec::new();
+                        loop {
+                            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            let Some(&k) = kinds.get(i) else {
+                                return mine;
+                            };
+                            mine.push((i, Tile::new(pattern(k))));
+                        }
+                    })
+                })
+                .collect();
+            workers
+                .into_iter()
+                .flat_map(|w| w.join().expect("a texture thread panicked"))
+                .collect()
+        });
+        made.sort_by_key(|(i, _)| *i);
+        let v: Vec<Tile> = made.into_iter().map(|(_, t)| t).collect();
         v.try_into().ok().expect("one tile per kind")
     })
 }
