@@ -238,7 +238,8 @@ impl<'a> RowCtx<'a> {
 
 /// Side of the square tiles that share one list of candidate solids. Smaller tiles have
 /// shorter lists and cost more lists: in a forest a ray tests 1.25 solids with tiles of 8,
-/// 1.61 with 16 and 2.44 with 32, and the lists cost 1.5 % of a render at 16.
+/// 1.61 with 16 and 2.44 with 32, and the lists cost 1.5 % of a render at 16; frame times
+/// at the three sizes were within this machine's noise.
 const TILE: usize = 16;
 
 /// One band of image rows from row `v0` on (`iband.len() / w` rows), tile by tile: each tile
