@@ -255,6 +255,7 @@ fn render_band(ctx: &RowCtx, v0: usize, iband: &mut [u8], dband: &mut [f32]) {
     let rows = iband.len() / w;
     let mut scratch = crate::bvh::Scratch::default();
     let (mut cands, mut stack) = (Vec::new(), Vec::new());
+    let mut l = Lanes::new(ctx.origin);
     for u0 in (0..w).step_by(TILE) {
         let u1 = (u0 + TILE).min(w);
         ctx.world.candidates(
@@ -263,16 +264,108 @@ fn render_band(ctx: &RowCtx, v0: usize, iband: &mut [u8], dband: &mut [f32]) {
             &mut cands,
             &mut stack,
         );
+        let n = u1 - u0;
         for r in 0..rows {
             let v = v0 + r;
-            let (row, col) = ctx.row_dirs(v);
-            for u in u0..u1 {
-                let dir = row + col * (u as f32 - ctx.cx);
-                let ray = Ray::new(ctx.origin, dir);
-                let hit = ctx.world.trace_candidates(&ray, FAR, &cands, &mut scratch);
-                let i = r * w + u;
-                iband[i] = shade(ctx, v * w + u, &ray, hit, &mut dband[i]);
+            let i0 = r * w + u0;
+            // Phase by phase over the tile's row: one pixel's work is a long chain (ray,
+            // hit, footprint, texture, noise) and the next pixel's does not fit in the
+            // out-of-order window, so pixel by pixel each waited on its own square roots
+            // and divisions; here each loop's iterations overlap, and the arithmetic-only
+            // phases are vectorised.
+            l.rays(ctx, v, u0);
+            for j in 0..n {
+                l.hits[j] = ctx
+                    .world
+                    .trace_candidates(&l.ray(j), FAR, &cands, &mut scratch);
             }
+            for (j, d) in dband[i0..i0 + n].iter_mut().enumerate() {
+                l.lum[j] = radiance(ctx, &l.ray(j), l.len[j], l.hits[j], d);
+            }
+            for (j, g) in l.noise[..n].iter_mut().enumerate() {
+                *g = gaussian(ctx.noise_seed, (v * w + u0 + j) as u64);
+            }
+            l.expose(ctx);
+            iband[i0..i0 + n].copy_from_slice(&l.grey[..n]);
+        }
+    }
+}
+
+/// The pixels of one tile row (`TILE` lanes; past the image's edge the lanes are computed
+/// and not used), structure of arrays.
+struct Lanes {
+    origin: V3,
+    dir: [[f32; TILE]; 3],
+    inv: [[f32; TILE]; 3],
+    /// `|dir|`.
+    len: [f32; TILE],
+    hits: [Option<crate::world::SurfaceHit>; TILE],
+    /// Radiance of each pixel's surface (or sky), before the sensor.
+    lum: [f32; TILE],
+    /// Each pixel's normal deviate for the sensor noise.
+    noise: [f32; TILE],
+    grey: [u8; TILE],
+}
+
+impl Lanes {
+    fn new(origin: V3) -> Self {
+        Lanes {
+            origin,
+            dir: [[0.0; TILE]; 3],
+            inv: [[0.0; TILE]; 3],
+            len: [0.0; TILE],
+            hits: [None; TILE],
+            lum: [0.0; TILE],
+            noise: [0.0; TILE],
+            grey: [0; TILE],
+        }
+    }
+
+    /// The rays of row `v` from column `u0` on: `dir(u) = row + col · (u − cx)`, their
+    /// inverses and lengths as [`Ray::new`] and `V3::norm` compute them.
+    #[inline(always)]
+    fn rays(&mut self, ctx: &RowCtx, v: usize, u0: usize) {
+        let (row, col) = ctx.row_dirs(v);
+        for j in 0..TILE {
+            let du = (u0 + j) as f32 - ctx.cx;
+            for a in 0..3 {
+                self.dir[a][j] = row[a] + col[a] * du;
+            }
+        }
+        for a in 0..3 {
+            for j in 0..TILE {
+                self.inv[a][j] = 1.0 / self.dir[a][j];
+            }
+        }
+        let [x, y, z] = &self.dir;
+        for j in 0..TILE {
+            self.len[j] = (x[j] * x[j] + y[j] * y[j] + z[j] * z[j]).sqrt();
+        }
+    }
+
+    #[inline(always)]
+    fn ray(&self, j: usize) -> Ray {
+        let [x, y, z] = &self.dir;
+        let [ix, iy, iz] = &self.inv;
+        Ray {
+            origin: self.origin,
+            dir: V3::new(x[j], y[j], z[j]),
+            inv: V3::new(ix[j], iy[j], iz[j]),
+        }
+    }
+
+    /// [`expose`] over the lanes (a loop the compiler vectorises).
+    #[inline(always)]
+    fn expose(&mut self, ctx: &RowCtx) {
+        let [x, y, z] = &self.dir;
+        for j in 0..TILE {
+            self.grey[j] = expose(
+                ctx,
+                V3::new(x[j], y[j], z[j]),
+                self.len[j],
+                self.lum[j],
+                self.noise[j],
+            );
         }
     }
 }
@@ -326,8 +419,8 @@ impl RowCtx<'_> {
 }
 
 /// The grey level of pixel `index` (row-major) whose ray met `hit`, and its depth into
-/// `depth` (left alone for the sky).
-#[inline(always)]
+/// `depth` (left alone for the sky): [`radiance`] then [`expose`], one pixel at a time.
+#[cfg(test)]
 fn shade(
     ctx: &RowCtx,
     index: usize,
@@ -335,25 +428,38 @@ fn shade(
     hit: Option<crate::world::SurfaceHit>,
     depth: &mut f32,
 ) -> u8 {
+    let len = ray.dir.norm();
+    let lum = radiance(ctx, ray, len, hit, depth);
+    expose(
+        ctx,
+        ray.dir,
+        len,
+        lum,
+        gaussian(ctx.noise_seed, index as u64),
+    )
+}
+
+/// The light reaching the camera along `ray` (length `len` = `|ray.dir|`) from the surface
+/// it met (`hit`; its depth goes into `depth`) or from the sky, before the sensor.
+#[inline(always)]
+fn radiance(
+    ctx: &RowCtx,
+    ray: &Ray,
+    len: f32,
+    hit: Option<crate::world::SurfaceHit>,
+    depth: &mut f32,
+) -> f32 {
     let RowCtx {
-        sun,
-        gain,
-        read_noise,
-        shot,
-        lighting,
-        noise_seed,
-        fx,
-        ..
+        sun, lighting, fx, ..
     } = *ctx;
     let dir = ray.dir;
-    let radiance = match hit {
+    match hit {
         Some(hit) => {
             *depth = hit.t;
             let p = ray.at(hit.t);
             // Metres covered by one pixel at this distance.
             // Slanted surfaces are blurred along one direction only; the
             // geometric mean of the two footprints keeps them sharp enough.
-            let len = dir.norm();
             let cos = (hit.normal.dot(&dir) / len).abs().max(0.05);
             let footprint = hit.t * len / (fx * cos.sqrt());
             let albedo = hit
@@ -363,7 +469,7 @@ fn shade(
             albedo * (ctx.world.ambient + (1.0 - ctx.world.ambient) * lambert)
         }
         None => {
-            let up = dir.z / dir.norm();
+            let up = dir.z / len;
             let s = ctx.world.sky.horizon
                 + (ctx.world.sky.zenith - ctx.world.sky.horizon) * up.clamp(0.0, 1.0);
             if lighting == Lighting::Backlit {
@@ -373,17 +479,30 @@ fn shade(
                 s
             }
         }
-    };
+    }
+}
+
+/// The sensor: the grey level for `radiance` along direction `dir` (length `len`), with
+/// the lighting's gain, glare and noise (`noise`: this pixel's normal deviate).
+#[inline(always)]
+fn expose(ctx: &RowCtx, dir: V3, len: f32, radiance: f32, noise: f32) -> u8 {
+    let RowCtx {
+        sun,
+        gain,
+        read_noise,
+        shot,
+        lighting,
+        ..
+    } = *ctx;
     let mut signal = radiance * gain * 255.0;
     if lighting == Lighting::Backlit {
         // Veiling glare: light scattered in the lens from the sun's direction.
-        let c = (dir.normalize().dot(&sun)).max(0.0);
+        let c = ((dir / len).dot(&sun)).max(0.0);
         signal += 90.0 * c.powi(8) + 20.0;
     }
     let sigma = (read_noise * read_noise + shot * shot * signal.max(0.0)).sqrt();
-    let n = gaussian(noise_seed, index as u64);
     // Round half up by truncation (no libm call); clamped first.
-    ((signal + sigma * n).clamp(0.0, 255.0) + 0.5) as u8
+    ((signal + sigma * noise).clamp(0.0, 255.0) + 0.5) as u8
 }
 
 /// The same image one ray at a time through the hierarchy (the tiles' reference in tests).
