@@ -279,8 +279,21 @@ fn render_band(ctx: &RowCtx, v0: usize, iband: &mut [u8], dband: &mut [f32]) {
                     .world
                     .trace_candidates(&l.ray(j), FAR, &cands, &mut scratch);
             }
+            // Footprints first: their square roots and divisions, then the texture reads.
             for (j, d) in dband[i0..i0 + n].iter_mut().enumerate() {
-                l.lum[j] = radiance(ctx, &l.ray(j), l.len[j], l.hits[j], d);
+                let ray = l.ray(j);
+                match &l.hits[j] {
+                    Some(h) => {
+                        *d = h.t;
+                        l.foot[j] = footprint(ctx, &ray, l.len[j], h);
+                    }
+                    None => l.lum[j] = sky_radiance(ctx, ray.dir, l.len[j]),
+                }
+            }
+            for j in 0..n {
+                if let Some(h) = &l.hits[j] {
+                    l.lum[j] = surface_radiance(ctx, &l.ray(j), h, l.foot[j]);
+                }
             }
             for (j, g) in l.noise[..n].iter_mut().enumerate() {
                 *g = gaussian(ctx.noise_seed, (v * w + u0 + j) as u64);
@@ -300,6 +313,8 @@ struct Lanes {
     /// `|dir|`.
     len: [f32; TILE],
     hits: [Option<crate::world::SurfaceHit>; TILE],
+    /// Pixel footprints on the surfaces hit ([`footprint`]).
+    foot: [f32; TILE],
     /// Radiance of each pixel's surface (or sky), before the sensor.
     lum: [f32; TILE],
     /// Each pixel's normal deviate for the sensor noise.
@@ -315,6 +330,7 @@ impl Lanes {
             inv: [[0.0; TILE]; 3],
             len: [0.0; TILE],
             hits: [None; TILE],
+            foot: [0.0; TILE],
             lum: [0.0; TILE],
             noise: [0.0; TILE],
             grey: [0; TILE],
@@ -429,7 +445,13 @@ fn shade(
     depth: &mut f32,
 ) -> u8 {
     let len = ray.dir.norm();
-    let lum = radiance(ctx, ray, len, hit, depth);
+    let lum = match hit {
+        Some(h) => {
+            *depth = h.t;
+            surface_radiance(ctx, ray, &h, footprint(ctx, ray, len, &h))
+        }
+        None => sky_radiance(ctx, ray.dir, len),
+    };
     expose(
         ctx,
         ray.dir,
@@ -439,46 +461,43 @@ fn shade(
     )
 }
 
-/// The light reaching the camera along `ray` (length `len` = `|ray.dir|`) from the surface
-/// it met (`hit`; its depth goes into `depth`) or from the sky, before the sensor.
+/// Metres covered by one pixel where `ray` (length `len` = `|ray.dir|`) met `hit`: slanted
+/// surfaces are blurred along one direction only, and the geometric mean of the two
+/// footprints keeps them sharp enough.
 #[inline(always)]
-fn radiance(
+fn footprint(ctx: &RowCtx, ray: &Ray, len: f32, hit: &crate::world::SurfaceHit) -> f32 {
+    let cos = (hit.normal.dot(&ray.dir) / len).abs().max(0.05);
+    hit.t * len / (ctx.fx * cos.sqrt())
+}
+
+/// The light reaching the camera along `ray` from the surface it met, seen with a pixel
+/// footprint of `footprint` metres, before the sensor.
+#[inline(always)]
+fn surface_radiance(
     ctx: &RowCtx,
     ray: &Ray,
-    len: f32,
-    hit: Option<crate::world::SurfaceHit>,
-    depth: &mut f32,
+    hit: &crate::world::SurfaceHit,
+    footprint: f32,
 ) -> f32 {
-    let RowCtx {
-        sun, lighting, fx, ..
-    } = *ctx;
-    let dir = ray.dir;
-    match hit {
-        Some(hit) => {
-            *depth = hit.t;
-            let p = ray.at(hit.t);
-            // Metres covered by one pixel at this distance.
-            // Slanted surfaces are blurred along one direction only; the
-            // geometric mean of the two footprints keeps them sharp enough.
-            let cos = (hit.normal.dot(&dir) / len).abs().max(0.05);
-            let footprint = hit.t * len / (fx * cos.sqrt());
-            let albedo = hit
-                .material
-                .reflectance_at(p, hit.normal, footprint, hit.pattern_offset);
-            let lambert = hit.normal.dot(&sun).max(0.0);
-            albedo * (ctx.world.ambient + (1.0 - ctx.world.ambient) * lambert)
-        }
-        None => {
-            let up = dir.z / len;
-            let s = ctx.world.sky.horizon
-                + (ctx.world.sky.zenith - ctx.world.sky.horizon) * up.clamp(0.0, 1.0);
-            if lighting == Lighting::Backlit {
-                // The sky around the sun clips.
-                s * 2.5
-            } else {
-                s
-            }
-        }
+    let p = ray.at(hit.t);
+    let albedo = hit
+        .material
+        .reflectance_at(p, hit.normal, footprint, hit.pattern_offset);
+    let lambert = hit.normal.dot(&ctx.sun).max(0.0);
+    albedo * (ctx.world.ambient + (1.0 - ctx.world.ambient) * lambert)
+}
+
+/// The sky's light along direction `dir` (length `len`).
+#[inline(always)]
+fn sky_radiance(ctx: &RowCtx, dir: V3, len: f32) -> f32 {
+    let up = dir.z / len;
+    let s =
+        ctx.world.sky.horizon + (ctx.world.sky.zenith - ctx.world.sky.horizon) * up.clamp(0.0, 1.0);
+    if ctx.lighting == Lighting::Backlit {
+        // The sky around the sun clips.
+        s * 2.5
+    } else {
+        s
     }
 }
 
