@@ -332,19 +332,29 @@ fn depth_row(
     row: &mut [f32],
 ) {
     use nalgebra::Vector3;
-    for (x, o) in row.iter_mut().enumerate() {
-        let p = inv * Vector3::new(x as f64, y as f64, 1.0);
-        let (sx, sy) = (p.x / p.z, p.y / p.z);
-        let (ix, iy) = (
-            sx.round().clamp(0.0, (w - 1) as f64) as usize,
-            sy.round().clamp(0.0, (hh - 1) as f64) as usize,
-        );
-        let z = depth[iy * w + ix] as f64;
-        if !z.is_finite() {
-            continue;
+    // In chunks, the source positions first (a loop the compiler vectorises: two divisions
+    // and two roundings a pixel), then the depth reads: one loop per pixel waited on each
+    // pixel's divisions in turn.
+    const CHUNK: usize = 64;
+    let mut src = [(0f64, 0f64); CHUNK];
+    for (c, out) in row.chunks_mut(CHUNK).enumerate() {
+        let x0 = c * CHUNK;
+        for (j, s) in src.iter_mut().enumerate() {
+            let p = inv * Vector3::new((x0 + j) as f64, y as f64, 1.0);
+            *s = (p.x / p.z, p.y / p.z);
         }
-        let ray = kinv * Vector3::new(sx, sy, 1.0);
-        *o = (r * (ray * z)).z as f32;
+        for (o, &(sx, sy)) in out.iter_mut().zip(&src) {
+            let (ix, iy) = (
+                sx.round().clamp(0.0, (w - 1) as f64) as usize,
+                sy.round().clamp(0.0, (hh - 1) as f64) as usize,
+            );
+            let z = depth[iy * w + ix] as f64;
+            if !z.is_finite() {
+                continue;
+            }
+            let ray = kinv * Vector3::new(sx, sy, 1.0);
+            *o = (r * (ray * z)).z as f32;
+        }
     }
 }
 
