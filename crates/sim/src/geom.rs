@@ -214,16 +214,29 @@ fn cuboid(ray: &Ray, min: [f32; 3], max: [f32; 3], t_max: f32) -> Option<Hit> {
         return None;
     }
     let (t, axis, outward) = if t0 > T_MIN {
-        (t0, axis0, -ray.dir[axis0].signum())
+        (t0, axis0, -component(&ray.dir, axis0).signum())
     } else {
-        (t1, axis1, ray.dir[axis1].signum())
+        (t1, axis1, component(&ray.dir, axis1).signum())
     };
     if t <= T_MIN || t >= t_max {
         return None;
     }
-    let mut normal = V3::zeros();
-    normal[axis] = outward;
-    Some(Hit { t, normal })
+    // Built from selects: a store into one lane and a reload of the vector stalled.
+    let lane = |a: usize| if axis == a { outward } else { 0.0 };
+    Some(Hit {
+        t,
+        normal: V3::new(lane(0), lane(1), lane(2)),
+    })
+}
+
+/// `v[a]` by selects (indexing a vector held in registers stores it first).
+#[inline(always)]
+fn component(v: &V3, a: usize) -> f32 {
+    match a {
+        0 => v.x,
+        1 => v.y,
+        _ => v.z,
+    }
 }
 
 #[inline(always)]
