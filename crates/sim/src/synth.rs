@@ -332,9 +332,9 @@ fn depth_row(
     row: &mut [f32],
 ) {
     use nalgebra::Vector3;
-    // In chunks, the source positions first (a loop the compiler vectorises: two divisions
-    // and two roundings a pixel), then the depth reads: one loop per pixel waited on each
-    // pixel's divisions in turn.
+    // In chunks, the source positions first (a loop the compiler vectorises, four pixels'
+    // two divisions at a time), then the roundings and depth reads: one loop per pixel
+    // waited on each pixel's divisions in turn.
     const CHUNK: usize = 64;
     let mut src = [(0f64, 0f64); CHUNK];
     for (c, out) in row.chunks_mut(CHUNK).enumerate() {
