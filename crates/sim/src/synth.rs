@@ -376,3 +376,68 @@ pub fn warp_nearest(values: &[f32], size: FrameSize, h: &[[f64; 3]; 3]) -> Vec<f
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A camera of an odd width (the last chunk of a row is partial).
+    fn camera() -> Intrinsics {
+        Intrinsics {
+            fx: 396.0,
+            fy: 400.0,
+            cx: 50.3,
+            cy: 18.6,
+            size: FrameSize::new(101, 37),
+        }
+    }
+
+    /// `h = K·R·K⁻¹` for a rotation by `theta` about the camera's y axis.
+    fn yaw_homography(k: &Intrinsics, theta: f64) -> [[f64; 3]; 3] {
+        let (s, c) = theta.sin_cos();
+        let kk = nalgebra::Matrix3::new(k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0);
+        let r = nalgebra::Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c);
+        let h = kk * r * kk.try_inverse().unwrap();
+        std::array::from_fn(|i| std::array::from_fn(|j| h[(i, j)]))
+    }
+
+    /// No rotation: every depth comes back as it was, sky included.
+    #[test]
+    fn rectified_depth_through_the_identity_is_the_depth() {
+        let k = camera();
+        let n = 101 * 37;
+        let depth: Vec<f32> = (0..n)
+            .map(|i| {
+                if i % 7 == 0 {
+                    f32::INFINITY
+                } else {
+                    1.0 + i as f32 * 0.01
+                }
+            })
+            .collect();
+        let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        assert_eq!(rectified_depth(&depth, &k, &id), depth);
+    }
+
+    /// A wall at depth Z0, seen through a view turned by θ about y. By hand: output pixel
+    /// (u, v) looks along q = ((u − cx)/fx, (v − cy)/fy, 1) in the turned frame, i.e. along
+    /// Rᵀq in the source frame; the wall meets it at Z0 · Rᵀq / (Rᵀq)_z, whose depth in the
+    /// turned frame is Z0 · q_z / (Rᵀq)_z = Z0 / (sin θ · (u − cx)/fx + cos θ).
+    #[test]
+    fn rectified_depth_of_a_wall_through_a_turn() {
+        let k = camera();
+        let (z0, theta) = (7.0f64, 5f64.to_radians());
+        let depth = vec![z0 as f32; 101 * 37];
+        let out = rectified_depth(&depth, &k, &yaw_homography(&k, theta));
+        for v in 0..37 {
+            for u in 0..101 {
+                let want = z0 / (theta.sin() * (u as f64 - k.cx) / k.fx + theta.cos());
+                let got = out[v * 101 + u] as f64;
+                assert!(
+                    (got - want).abs() < 1e-5 * want,
+                    "({u}, {v}): {got} against {want}"
+                );
+            }
+        }
+    }
+}
