@@ -21,11 +21,14 @@ use rayon::prelude::*;
 
 /// Disparities per band.
 pub const K: usize = 32;
-/// Bytes of one path state: `[BIG; MID] L[0..K] [BIG; ..]`.
-const STATE: usize = 128;
-/// Index of `L[0]` in a state: K + 2 sentinels before it, so that a window shifted by up to
-/// −(K + 1) (one before band index 0) stays inside.
-const MID: usize = K + 2;
+/// Bytes of one path state, `[BIG; MID] L[0..K] [BIG; ..]`: one cache line ([`State`]).
+const STATE: usize = 64;
+/// Index of `L[0]` in a state. A window of the state shifted by `s` (band indices s − 1 ..
+/// s + K) lies inside it for |s| <= [`NEAR`]; larger shifts (rare: depth edges) are read
+/// from a padded copy.
+const MID: usize = 16;
+/// Largest band shift read straight from a state.
+const NEAR: i32 = (MID - 1) as i32;
 /// Sentinel outside a band.
 const BIG: u8 = u8::MAX;
 
@@ -189,9 +192,7 @@ fn step(
     p2: u8,
     out: &mut [u8; STATE],
 ) -> u8 {
-    // L_q at band index k + s sits at MID + k + s; the window starts one before (k − 1).
-    let base = window_start(shift);
-    let win: &[u8; K + 2] = prev[base..base + K + 2].try_into().expect("K + 2 values");
+    let win = window(prev, shift);
     let jump = prev_min.saturating_add(p2);
     let o: &mut [u8; K] = (&mut out[MID..MID + K]).try_into().expect("K values");
     let mut m = u8::MAX;
@@ -205,14 +206,39 @@ fn step(
     m
 }
 
-/// Index in a state of the value before band index 0 of a pixel whose band starts `shift`
-/// above the previous one's. At ±(K + 1) every value of the window, its ends included, is a
-/// sentinel, so larger shifts are clamped there; at ±K one end still sees the neighbour's
-/// last (first) value.
+/// The previous state seen from a pixel whose band starts `shift` above its own: `win[j]` is
+/// its value at band index j − 1 + shift, [`BIG`] outside its band. At ±(K + 1) and beyond
+/// every value is a sentinel; at ±K one end still sees the neighbour's last (first) value.
 #[inline(always)]
-fn window_start(shift: i32) -> usize {
-    let s = shift.clamp(-(K as i32) - 1, K as i32 + 1);
-    (MID as i32 + s - 1) as usize
+fn window(prev: &[u8; STATE], shift: i32) -> [u8; K + 2] {
+    let mut win = [BIG; K + 2];
+    // Band indices lo .. hi of the window fall inside the previous band.
+    let (lo, hi) = ((shift - 1).max(0), (shift + K as i32 + 1).min(K as i32));
+    if lo < hi {
+        let (lo, hi) = (lo as usize, hi as usize);
+        let at = (lo as i32 - (shift - 1)) as usize;
+        win[at..at + hi - lo].copy_from_slice(&prev[MID + lo..MID + hi]);
+    }
+    win
+}
+
+/// A path state: one aligned cache line, so that each state load and store touches one line
+/// and the rows of states (3 paths, two rows) take half the cache they did at 128 bytes.
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct State([u8; STATE]);
+
+impl std::ops::Deref for State {
+    type Target = [u8; STATE];
+    fn deref(&self) -> &[u8; STATE] {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for State {
+    fn deref_mut(&mut self) -> &mut [u8; STATE] {
+        &mut self.0
+    }
 }
 
 /// `out = a + b` over the band, widened to u16 (the horizontal and vertical paths only).
@@ -259,9 +285,9 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
     (o, op): (&[u16], &[u16]),
     p2: [&[u8]; 4],
     p1: u8,
-    prev: [&[[u8; STATE]]; 3],
+    prev: [&[State]; 3],
     prev_min: [&[u8]; 3],
-    cur: [&mut [[u8; STATE]]; 3],
+    cur: [&mut [State]; 3],
     cur_min: [&mut [u8]; 3],
     orow: &mut [u16],
 ) {
@@ -281,10 +307,16 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
     assert!(cvm.len() == w && cam.len() == w && cbm.len() == w);
     assert!(orow.len() == w * K);
     let empty = fresh_state();
+    // Padded copies for large shifts: `far` takes a state's K values at 2K (the rest stays
+    // BIG), `big_row` is all BIG.
+    let mut far = [BIG; 5 * K];
+    let big_row = [BIG; 5 * K];
+    let (far, big_row) = (far.as_mut_ptr(), big_row.as_ptr());
     // SAFETY (whole block): every index below is < w, the length of every slice (asserted);
-    // state loads stay inside STATE bytes (see `window_start`), cost loads are the K bytes of
-    // a cell, the sums are 32 u16 at x · K of `orow` (w · K long); AVX2 is enabled here and
-    // checked by the caller.
+    // state loads stay inside STATE bytes (shifts up to NEAR; larger ones read `far` at
+    // 2K + s − 1 ..= 2K + s + K + 1 for |s| <= K, inside 5K, or `big_row`), cost loads are
+    // the K bytes of a cell, the sums are 32 u16 at x · K of `orow` (w · K long); AVX2 is
+    // enabled here and checked by the caller.
     unsafe {
         let big = _mm256_set1_epi8(-1);
         let p1v = _mm256_set1_epi8(p1 as i8);
@@ -323,8 +355,21 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
             let v = if FIRST {
                 c
             } else {
-                let pp = q.add(window_start(ox - oq));
-                let lo = _mm256_loadu_si256(pp as *const __m256i);
+                let s = ox - oq;
+                // The window starts one before band index s (see `window`).
+                let (pp, lo) = if (-NEAR..=NEAR).contains(&s) {
+                    let pp = q.add((MID as i32 + s - 1) as usize);
+                    (pp, _mm256_loadu_si256(pp as *const __m256i))
+                } else if s.abs() > K as i32 {
+                    (big_row.add(K), big)
+                } else {
+                    // Rare large shifts: from a copy with more padding (this one stalls).
+                    let at = far.add(2 * K);
+                    let v = _mm256_loadu_si256(q.add(MID) as *const __m256i);
+                    _mm256_storeu_si256(at as *mut __m256i, v);
+                    let pp = at.offset(s as isize - 1) as *const u8;
+                    (pp, _mm256_loadu_si256(pp as *const __m256i))
+                };
                 let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
                 let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
                 core(c, lo, mid, hi, splat(mq), splat(p2))
@@ -462,8 +507,8 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
     }
 }
 
-fn fresh_state() -> [u8; STATE] {
-    let mut s = [BIG; STATE];
+fn fresh_state() -> State {
+    let mut s = State([BIG; STATE]);
     s[MID..MID + K].fill(0);
     s
 }
@@ -587,7 +632,7 @@ pub struct PassState {
     avx2: bool,
     next: usize,
     lut: [u8; 256],
-    rows: [Vec<[u8; STATE]>; 7],
+    rows: [Vec<State>; 7],
     mins: [Vec<u8>; 6],
 }
 
