@@ -1250,8 +1250,11 @@ fn wta_row_with(
     mrow: &mut [f32],
 ) {
     let w = lrow.len();
-    let mut best_r = vec![u16::MAX; w];
-    let mut d_r = vec![u16::MAX; w];
+    // The right view's best sums and disparities, column c at c + K: a band cut by the
+    // image's left edge reaches "columns" down to 1 − K, whose sums are u16::MAX (see
+    // `wta_pixel`) and never win, so every pixel updates a whole window of K.
+    let mut best_r = vec![u16::MAX; w + K];
+    let mut d_r = vec![u16::MAX; w + K];
     let mut s = [0u16; K];
     #[cfg(target_arch = "x86_64")]
     let mut win = RightWindow::new();
@@ -1284,26 +1287,18 @@ fn wta_row_with(
         };
         #[cfg(not(target_arch = "x86_64"))]
         let (best, bk, second) = wta_pixel(fo, bo, valid, &mut s);
+        // The window's first slot, column x − o − (K − 1), sits at x + 1 − o.
+        let at = x + 1 - o;
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY (both calls): only with AVX2, which the CPU reports.
-            if valid == K {
-                unsafe {
-                    win.place(x + 1 - o - K, &mut best_r, &mut d_r);
-                    win.update(&s, o);
-                }
-            } else {
-                unsafe { win.flush(&mut best_r, &mut d_r) };
-                right_scalar(&s, valid, x, o, &mut best_r, &mut d_r);
+            unsafe {
+                win.place(at, &mut best_r, &mut d_r);
+                win.update(&s, o);
             }
         }
         if !avx2 {
-            if valid == K {
-                let r = x + 1 - o - K..x + 1 - o;
-                right_window(&s, o, &mut best_r[r.clone()], &mut d_r[r]);
-            } else {
-                right_scalar(&s, valid, x, o, &mut best_r, &mut d_r);
-            }
+            right_window(&s, o, &mut best_r[at..at + K], &mut d_r[at..at + K]);
         }
         let m = second.saturating_sub(best) as f32 / best.max(1) as f32;
         mrow[x] = m;
@@ -1324,31 +1319,12 @@ fn wta_row_with(
         lrow[x] = dsub;
     }
     #[cfg(target_arch = "x86_64")]
-    #[cfg(target_arch = "x86_64")]
     if avx2 {
         // SAFETY: only with AVX2, which the CPU reports.
         unsafe { win.flush(&mut best_r, &mut d_r) };
     }
-    for (r, &d) in rrow.iter_mut().zip(&d_r) {
+    for (r, &d) in rrow.iter_mut().zip(&d_r[K..]) {
         *r = if d == u16::MAX { NONE } else { d as f32 };
-    }
-}
-
-/// The right view's update for a pixel whose band is cut by the image's left edge.
-fn right_scalar(
-    s: &[u16; K],
-    valid: usize,
-    x: usize,
-    o: usize,
-    best_r: &mut [u16],
-    d_r: &mut [u16],
-) {
-    for (k, &v) in s[..valid].iter().enumerate() {
-        let xr = x - o - k;
-        if v < best_r[xr] {
-            best_r[xr] = v;
-            d_r[xr] = (o + k) as u16;
-        }
     }
 }
 
