@@ -21,14 +21,17 @@ use rayon::prelude::*;
 
 /// Disparities per band.
 pub const K: usize = 32;
-/// Bytes of one path state, `[BIG; MID] L[0..K] [BIG; ..]`: one cache line ([`State`]).
+/// Bytes of one path state, `[BIG; MID] L[0..K] [BIG; ..] min L`: one cache line
+/// ([`State`]).
 const STATE: usize = 64;
 /// Index of `L[0]` in a state. A window of the state shifted by `s` (band indices s − 1 ..
-/// s + K) lies inside it for |s| <= [`NEAR`]; larger shifts (rare: depth edges) are read
-/// from a padded copy.
+/// s + K) lies in its bytes 1 .. 63 for |s| <= [`NEAR`]; larger shifts (rare: depth edges)
+/// are read from a padded copy.
 const MID: usize = 16;
 /// Largest band shift read straight from a state.
-const NEAR: i32 = (MID - 1) as i32;
+const NEAR: i32 = (MID - 2) as i32;
+/// Index of `min_k L[k]` in a state (beyond every window read from it).
+const MINB: usize = STATE - 1;
 /// Sentinel outside a band.
 const BIG: u8 = u8::MAX;
 
@@ -228,6 +231,17 @@ fn window(prev: &[u8; STATE], shift: i32) -> [u8; K + 2] {
 #[repr(C, align(64))]
 struct State([u8; STATE]);
 
+/// A pixel's vertical and two diagonal path states in one pass (`a` continues to the next
+/// row's pixel x + 1 in scan order, `b` to x − 1): one pointer reaches all three, with their
+/// minima, which keeps the AVX2 row loop's addresses in registers.
+#[derive(Clone, Copy)]
+#[repr(C)]
+struct Paths {
+    v: State,
+    a: State,
+    b: State,
+}
+
 impl std::ops::Deref for State {
     type Target = [u8; STATE];
     fn deref(&self) -> &[u8; STATE] {
@@ -279,32 +293,22 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
-    forward: bool,
+unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
     crow: &[[u8; K]],
     (o, op): (&[u16], &[u16]),
     p2: [&[u8]; 4],
     p1: u8,
-    prev: [&[State]; 3],
-    prev_min: [&[u8]; 3],
-    cur: [&mut [State]; 3],
-    cur_min: [&mut [u8]; 3],
+    prev: &[Paths],
+    cur: &mut [Paths],
     orow: &mut [u16],
 ) {
     use std::arch::x86_64::*;
     const { assert!(K == 32) };
     let w = crow.len();
-    let [pv, pa, pb] = prev;
-    let [pvm, pam, pbm] = prev_min;
-    let [cv, ca, cb] = cur;
-    let [cvm, cam, cbm] = cur_min;
     let [p2v, p2a, p2b, p2h] = p2;
     assert!(o.len() == w && op.len() == w);
     assert!(p2v.len() >= w && p2a.len() >= w && p2b.len() >= w && p2h.len() >= w);
-    assert!(pv.len() == w && pa.len() == w && pb.len() == w);
-    assert!(pvm.len() == w && pam.len() == w && pbm.len() == w);
-    assert!(cv.len() == w && ca.len() == w && cb.len() == w);
-    assert!(cvm.len() == w && cam.len() == w && cbm.len() == w);
+    assert!(prev.len() == w && cur.len() == w);
     assert!(orow.len() == w * K);
     let empty = fresh_state();
     // Padded copies for large shifts: `far` takes a state's K values at 2K (the rest stays
@@ -341,17 +345,9 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
             _mm256_broadcastb_epi8(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)))
         };
         let splat = |b: *const u8| _mm256_set1_epi8(*b as i8);
-        // A vertical or diagonal step from state `q` (band start `oq`); writes `out` and its
-        // minimum `out_min` and returns the new costs.
-        let step = |c: __m256i,
-                    ox: i32,
-                    q: *const u8,
-                    oq: i32,
-                    mq: *const u8,
-                    p2: *const u8,
-                    out: *mut u8,
-                    out_min: &mut u8|
-         -> __m256i {
+        // A vertical or diagonal step from state `q` (band start `oq`); writes the new costs
+        // and their minimum to `out` and returns the costs.
+        let step = |c: __m256i, ox: i32, q: *const u8, oq: i32, p2: *const u8, out: *mut u8| {
             let v = if FIRST {
                 c
             } else {
@@ -372,10 +368,10 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
                 };
                 let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
                 let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
-                core(c, lo, mid, hi, splat(mq), splat(p2))
+                core(c, lo, mid, hi, splat(q.add(MINB)), splat(p2))
             };
             _mm256_storeu_si256(out.add(MID) as *mut __m256i, v);
-            *out_min = hmin(v);
+            *out.add(MINB) = hmin(v);
             v
         };
         // shifted(v, t)[k] = v[k + t], BIG outside 0..K.
@@ -393,72 +389,50 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
                 _ => unreachable!("shifts beyond 3 take the memory path"),
             }
         };
-        let zero = 0u8;
-        let mut prev = _mm256_setzero_si256();
+        let mut prev_h = _mm256_setzero_si256();
         let mut prev_min = _mm256_setzero_si256();
         // The previous costs at 2K of BIG padding: windows at shifts −(K + 1) ..= K + 1 read
         // 2K + s − 1 .. 2K + s + 1 + K, inside 5K.
         let mut spill = [BIG; 5 * K];
         for xs in 0..w {
-            let x = if forward { xs } else { w - 1 - xs };
+            let x = if FORWARD { xs } else { w - 1 - xs };
             let c = _mm256_loadu_si256(crow.get_unchecked(x).as_ptr() as *const __m256i);
             let ox = *o.get_unchecked(x) as i32;
+            let out = cur.as_mut_ptr().add(x);
             // Vertical and diagonals.
             let vv = step(
                 c,
                 ox,
-                pv.get_unchecked(x).as_ptr(),
+                prev.get_unchecked(x).v.as_ptr(),
                 *op.get_unchecked(x) as i32,
-                pvm.as_ptr().add(x),
                 p2v.as_ptr().add(x),
-                cv.get_unchecked_mut(x).as_mut_ptr(),
-                cvm.get_unchecked_mut(x),
+                (*out).v.as_mut_ptr(),
             );
             // At the row's ends a diagonal starts afresh (`empty`, minimum 0: the step is the
             // cost itself, whatever P2).
-            let (qa, oa, ma) = if x == 0 {
-                (empty.as_ptr(), ox, &raw const zero)
-            } else {
-                (
-                    pa.get_unchecked(x - 1).as_ptr(),
-                    *op.get_unchecked(x - 1) as i32,
-                    pam.as_ptr().add(x - 1),
-                )
-            };
             let va = if DIAG {
-                step(
-                    c,
-                    ox,
-                    qa,
-                    oa,
-                    ma,
-                    p2a.as_ptr().add(x),
-                    ca.get_unchecked_mut(x).as_mut_ptr(),
-                    cam.get_unchecked_mut(x),
-                )
+                let (qa, oa) = if x == 0 {
+                    (empty.as_ptr(), ox)
+                } else {
+                    (
+                        prev.get_unchecked(x - 1).a.as_ptr(),
+                        *op.get_unchecked(x - 1) as i32,
+                    )
+                };
+                step(c, ox, qa, oa, p2a.as_ptr().add(x), (*out).a.as_mut_ptr())
             } else {
                 _mm256_setzero_si256()
             };
-            let (qb, ob, mb) = if x + 1 == w {
-                (empty.as_ptr(), ox, &raw const zero)
-            } else {
-                (
-                    pb.get_unchecked(x + 1).as_ptr(),
-                    *op.get_unchecked(x + 1) as i32,
-                    pbm.as_ptr().add(x + 1),
-                )
-            };
             let vb = if DIAG {
-                step(
-                    c,
-                    ox,
-                    qb,
-                    ob,
-                    mb,
-                    p2b.as_ptr().add(x),
-                    cb.get_unchecked_mut(x).as_mut_ptr(),
-                    cbm.get_unchecked_mut(x),
-                )
+                let (qb, ob) = if x + 1 == w {
+                    (empty.as_ptr(), ox)
+                } else {
+                    (
+                        prev.get_unchecked(x + 1).b.as_ptr(),
+                        *op.get_unchecked(x + 1) as i32,
+                    )
+                };
+                step(c, ox, qb, ob, p2b.as_ptr().add(x), (*out).b.as_mut_ptr())
             } else {
                 _mm256_setzero_si256()
             };
@@ -466,15 +440,19 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
             let v = if xs == 0 {
                 c
             } else {
-                let xp = if forward { x - 1 } else { x + 1 };
+                let xp = if FORWARD { x - 1 } else { x + 1 };
                 let s = ox - *o.get_unchecked(xp) as i32;
                 let (lo, mid, hi) = if (-2..=2).contains(&s) {
-                    (shifted(prev, s - 1), shifted(prev, s), shifted(prev, s + 1))
+                    (
+                        shifted(prev_h, s - 1),
+                        shifted(prev_h, s),
+                        shifted(prev_h, s + 1),
+                    )
                 } else if s.abs() > K as i32 + 1 {
                     (big, big, big)
                 } else {
                     // Rare large shifts: through memory (this one stalls).
-                    _mm256_storeu_si256(spill.as_mut_ptr().add(2 * K) as *mut __m256i, prev);
+                    _mm256_storeu_si256(spill.as_mut_ptr().add(2 * K) as *mut __m256i, prev_h);
                     let at = |t: i32| {
                         _mm256_loadu_si256(
                             spill.as_ptr().offset(2 * K as isize + t as isize) as *const __m256i
@@ -485,7 +463,7 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
                 core(c, lo, mid, hi, prev_min, splat(p2h.as_ptr().add(x)))
             };
             prev_min = hmin_all(v);
-            prev = v;
+            prev_h = v;
             // Sum of the four paths (two without `DIAG`), widened to u16.
             let wide = |v: __m256i, h: usize| {
                 _mm256_cvtepu8_epi16(if h == 0 {
@@ -510,6 +488,7 @@ unsafe fn row_avx2<const DIAG: bool, const FIRST: bool>(
 fn fresh_state() -> State {
     let mut s = State([BIG; STATE]);
     s[MID..MID + K].fill(0);
+    s[MINB] = 0;
     s
 }
 
@@ -632,15 +611,18 @@ pub struct PassState {
     avx2: bool,
     next: usize,
     lut: [u8; 256],
-    rows: [Vec<State>; 7],
-    mins: [Vec<u8>; 6],
+    /// The previous row's and this row's vertical and diagonal states.
+    prev: Vec<Paths>,
+    cur: Vec<Paths>,
+    /// The horizontal path's states (portable kernels only: AVX2 keeps them in registers).
+    hz: Vec<State>,
 }
 
 impl std::fmt::Debug for PassState {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("PassState")
             .field("forward", &self.forward)
-            .field("width", &self.rows[0].len())
+            .field("width", &self.prev.len())
             .field("next", &self.next)
             .finish_non_exhaustive()
     }
@@ -659,20 +641,26 @@ impl PassState {
 
     fn with_kernels(w: usize, pen: Penalties, forward: bool, avx2: bool) -> Self {
         let empty = fresh_state();
+        let paths = Paths {
+            v: empty,
+            a: empty,
+            b: empty,
+        };
         Self {
             forward,
             avx2,
             next: 0,
             lut: std::array::from_fn(|d| pen.p2_between(0, d as u8)),
-            rows: std::array::from_fn(|_| vec![empty; w]),
-            mins: std::array::from_fn(|_| vec![0u8; w]),
+            prev: vec![paths; w],
+            cur: vec![paths; w],
+            hz: vec![empty; w],
         }
     }
 
     /// Makes the state ready for a new pass, keeping its memory when the width is the same
     /// (the sentinel padding is never written after creation).
     pub fn reset(&mut self, w: usize, pen: Penalties, forward: bool) {
-        if self.rows[0].len() != w {
+        if self.prev.len() != w {
             *self = Self::with_kernels(w, pen, forward, self.avx2);
             return;
         }
@@ -719,8 +707,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
     let lut = st.lut;
     let p2_of = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
     let empty = fresh_state();
-    let [pv, pa, pb, cv, ca, cb, hz] = &mut st.rows;
-    let [pv_min, pa_min, pb_min, cv_min, ca_min, cb_min] = &mut st.mins;
+    let (prev, cur, hz) = (&mut st.prev, &mut st.cur, &mut st.hz);
     let y = if forward { ys } else { h - 1 - ys };
     let yp = match (ys, forward) {
         (0, _) => y,
@@ -733,83 +720,58 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
     let orow = &mut out[..w * K];
     #[cfg(target_arch = "x86_64")]
     if avx2 {
-        let row = match (diagonals, ys == 0) {
-            (true, false) => row_avx2::<true, false>,
-            (true, true) => row_avx2::<true, true>,
-            (false, false) => row_avx2::<false, false>,
-            (false, true) => row_avx2::<false, true>,
+        let row = match (forward, diagonals, ys == 0) {
+            (true, true, false) => row_avx2::<true, true, false>,
+            (true, true, true) => row_avx2::<true, true, true>,
+            (true, false, false) => row_avx2::<true, false, false>,
+            (true, false, true) => row_avx2::<true, false, true>,
+            (false, true, false) => row_avx2::<false, true, false>,
+            (false, true, true) => row_avx2::<false, true, true>,
+            (false, false, false) => row_avx2::<false, false, false>,
+            (false, false, true) => row_avx2::<false, false, true>,
         };
         // SAFETY: only with AVX2, which the CPU reports.
-        unsafe {
-            row(
-                forward,
-                crow,
-                (o, op),
-                maps.rows(y, forward),
-                p1,
-                [pv, pa, pb],
-                [pv_min, pa_min, pb_min],
-                [cv, ca, cb],
-                [cv_min, ca_min, cb_min],
-                orow,
-            )
-        };
+        unsafe { row(crow, (o, op), maps.rows(y, forward), p1, prev, cur, orow) };
     }
     if !avx2 {
         if ys == 0 {
             // Every path starts here: L = C.
             for x in 0..w {
-                for st in [&mut cv[x], &mut ca[x], &mut cb[x]] {
+                let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
+                let p = &mut cur[x];
+                for st in [&mut p.v, &mut p.a, &mut p.b] {
                     // (The diagonal states are written without `diagonals` too: unused.)
                     st[MID..MID + K].copy_from_slice(&crow[x]);
+                    st[MINB] = m;
                 }
-                let m = crow[x].iter().copied().fold(u8::MAX, u8::min);
-                (cv_min[x], ca_min[x], cb_min[x]) = (m, m, m);
             }
         } else {
             for x in 0..w {
                 let c = &crow[x];
                 let ox = o[x] as i32;
-                cv_min[x] = step(
-                    c,
-                    &pv[x],
-                    ox - op[x] as i32,
-                    pv_min[x],
-                    p1,
-                    p2_of(g[x], gp[x]),
-                    &mut cv[x],
-                );
+                let q = &prev[x].v;
+                let shift = ox - op[x] as i32;
+                let m = step(c, q, shift, q[MINB], p1, p2_of(g[x], gp[x]), &mut cur[x].v);
+                cur[x].v[MINB] = m;
                 if !diagonals {
                     continue;
                 }
-                let (pa_x, pam, sa) = if x == 0 {
-                    (&empty, 0, 0)
+                let (q, shift) = if x == 0 {
+                    (&empty, 0)
                 } else {
-                    (&pa[x - 1], pa_min[x - 1], ox - op[x - 1] as i32)
+                    (&prev[x - 1].a, ox - op[x - 1] as i32)
                 };
-                ca_min[x] = step(
-                    c,
-                    pa_x,
-                    sa,
-                    pam,
-                    p1,
-                    p2_of(g[x], gp[x.saturating_sub(1)]),
-                    &mut ca[x],
-                );
-                let (pb_x, pbm, sb) = if x + 1 == w {
-                    (&empty, 0, 0)
+                let p2 = p2_of(g[x], gp[x.saturating_sub(1)]);
+                let m = step(c, q, shift, q[MINB], p1, p2, &mut cur[x].a);
+                cur[x].a[MINB] = m;
+                let (q, shift) = if x + 1 == w {
+                    (&empty, 0)
                 } else {
-                    (&pb[x + 1], pb_min[x + 1], ox - op[x + 1] as i32)
+                    (&prev[x + 1].b, ox - op[x + 1] as i32)
                 };
-                cb_min[x] = step(
-                    c,
-                    pb_x,
-                    sb,
-                    pbm,
-                    p1,
-                    p2_of(g[x], gp[(x + 1).min(w - 1)]),
-                    &mut cb[x],
-                );
+                let p2 = p2_of(g[x], gp[(x + 1).min(w - 1)]);
+                let m = step(c, q, shift, q[MINB], p1, p2, &mut cur[x].b);
+                cur[x].b[MINB] = m;
             }
         }
         // Horizontal, in scan order, with the four paths summed as each pixel completes.
@@ -828,19 +790,15 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
             };
             prev_min = step(&crow[x], &before, s, pm, p1, p2_of(g[x], g[xp]), &mut hz[x]);
             let o = &mut orow[x * K..(x + 1) * K];
+            let p = &cur[x];
             if diagonals {
-                sum4(&hz[x], &cv[x], &ca[x], &cb[x], o);
+                sum4(&hz[x], &p.v, &p.a, &p.b, o);
             } else {
-                sum2(&hz[x], &cv[x], o);
+                sum2(&hz[x], &p.v, o);
             }
         }
     }
-    std::mem::swap(pv, cv);
-    std::mem::swap(pa, ca);
-    std::mem::swap(pb, cb);
-    std::mem::swap(pv_min, cv_min);
-    std::mem::swap(pa_min, ca_min);
-    std::mem::swap(pb_min, cb_min);
+    std::mem::swap(prev, cur);
 }
 
 /// One whole pass, its path sums in `out` (`[y][x][K]`).
@@ -872,7 +830,7 @@ pub fn aggregate_wta(
 }
 
 /// What [`aggregate_wta_with`] keeps between calls: the two pass states (their rows are about
-/// 0.6 MB each at 640 columns) and the P2 maps.
+/// 0.3 MB each at 640 columns) and the P2 maps.
 #[derive(Debug, Clone, Default)]
 pub struct PassMemory {
     states: Option<Box<[PassState; 2]>>,
@@ -1485,8 +1443,13 @@ mod tests {
         let mut want = [21u8; K];
         want[K - 1] = 6;
         assert_eq!(&out[MID..MID + K], &want);
-        // The padding stays sentinels.
-        assert!(out[..MID].iter().chain(&out[MID + K..]).all(|&v| v == BIG));
+        // The padding stays sentinels (the minimum's byte is the caller's).
+        assert!(
+            out[..MID]
+                .iter()
+                .chain(&out[MID + K..MINB])
+                .all(|&v| v == BIG)
+        );
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -1526,8 +1489,11 @@ mod tests {
         let mut o = 20i32;
         let off: Vec<u16> = (0..w * h)
             .map(|_| {
-                // Shifts of every kind: none, register shuffles, memory, the band's edges.
-                let jumps = [0, 0, 1, -1, 2, -2, 7, -9, 40, -40, 31, -32, 33, -33, 34];
+                // Shifts of every kind: none, register shuffles, straight from a state (up to
+                // ±NEAR), from the padded copy, the band's edges.
+                let jumps = [
+                    0, 0, 1, -1, 2, -2, 7, -9, 14, -14, 15, -15, 40, -40, 31, -32, 33, -33, 34,
+                ];
                 o = (o + jumps[lcg(&mut seed) as usize % jumps.len()]).clamp(0, 40);
                 o as u16
             })
