@@ -985,6 +985,22 @@ fn wta_pixel(f: &[u16], b: &[u16], valid: usize, s: &mut [u16; K]) -> (u16, usiz
     (best, bk, second)
 }
 
+/// Per band index b: all ones at b − 1, b and b + 1 (the best and its neighbours), else 0.
+#[cfg(target_arch = "x86_64")]
+static WTA_NEAR: [[u16; K]; K] = {
+    let mut t = [[0u16; K]; K];
+    let mut b = 0;
+    while b < K {
+        let mut k = b.saturating_sub(1);
+        while k <= b + 1 && k < K {
+            t[b][k] = u16::MAX;
+            k += 1;
+        }
+        b += 1;
+    }
+    t
+};
+
 /// [`wta_pixel`] with AVX2 (the band is two registers of u16).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -1024,20 +1040,25 @@ unsafe fn wta_pixel_avx2(
             let m = _mm_min_epu16(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
             _mm_extract_epi16(_mm_minpos_epu16(m), 0) as u16
         };
-        let best = hmin(_mm256_min_epu16(s0, s1));
-        let bv = _mm256_set1_epi16(best as i16);
-        let m0 = _mm256_movemask_epi8(_mm256_cmpeq_epi16(s0, bv)) as u32 as u64;
-        let m1 = _mm256_movemask_epi8(_mm256_cmpeq_epi16(s1, bv)) as u32 as u64;
-        let bk = ((m0 | (m1 << 32)).trailing_zeros() / 2) as usize;
-        let lo = _mm256_set1_epi16(bk as i16 - 1);
-        let hi = _mm256_set1_epi16(bk as i16 + 1);
-        let far = |v: __m256i, h: usize| {
-            let k = _mm256_add_epi16(lane, _mm256_set1_epi16(16 * h as i16));
-            let keep = _mm256_or_si256(_mm256_cmpgt_epi16(lo, k), _mm256_cmpgt_epi16(k, hi));
-            _mm256_blendv_epi8(ones, v, keep)
+        // The best sum and its first band index at once, from keys `(sum << 5) | k`: a sum of
+        // eight paths is below 2^11, so the keys order by sum, then by index, and the
+        // out-of-image lanes (all ones, shifted) stay above every real key.
+        const {
+            assert!(8 * (crate::census::MAX_COST as usize + crate::sgm::MAX_P2 as usize) < 1 << 11)
         };
-        let second = hmin(_mm256_min_epu16(far(s0, 0), far(s1, 1)));
-        (best, bk.min(K - 1), second)
+        let key = |v: __m256i, h: usize| {
+            let k = _mm256_add_epi16(lane, _mm256_set1_epi16(16 * h as i16));
+            _mm256_or_si256(_mm256_slli_epi16::<5>(v), k)
+        };
+        let kmin = hmin(_mm256_min_epu16(key(s0, 0), key(s1, 1)));
+        let (best, bk) = (kmin >> 5, (kmin & 31) as usize);
+        // The best away from it: its index and both neighbours masked out (all ones).
+        let mask = WTA_NEAR[bk].as_ptr();
+        let second = hmin(_mm256_min_epu16(
+            _mm256_or_si256(s0, _mm256_loadu_si256(mask as *const __m256i)),
+            _mm256_or_si256(s1, _mm256_loadu_si256(mask.add(16) as *const __m256i)),
+        ));
+        (best, bk, second)
     }
 }
 
