@@ -1043,9 +1043,7 @@ unsafe fn wta_pixel_avx2(
         // The best sum and its first band index at once, from keys `(sum << 5) | k`: a sum of
         // eight paths is below 2^11, so the keys order by sum, then by index, and the
         // out-of-image lanes (all ones, shifted) stay above every real key.
-        const {
-            assert!(8 * (crate::census::MAX_COST as usize + crate::sgm::MAX_P2 as usize) < 1 << 11)
-        };
+        const { assert!(8 * (crate::census::MAX_COST as usize + crate::sgm::MAX_P2 as usize) < 1 << 11) };
         let key = |v: __m256i, h: usize| {
             let k = _mm256_add_epi16(lane, _mm256_set1_epi16(16 * h as i16));
             _mm256_or_si256(_mm256_slli_epi16::<5>(v), k)

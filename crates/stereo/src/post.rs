@@ -367,26 +367,91 @@ pub fn left_right_check_into(
         .zip(right.par_chunks(w))
         .zip(occluded.par_chunks_mut(w))
         .for_each(|((l, r), occ)| {
-            for x in 0..w {
-                let d = l[x];
-                if d.is_nan() {
-                    continue;
-                }
-                // Nearest column, without `round` (a library call on baseline x86-64).
-                let xr = x as f32 - d + 0.5;
-                let xi = if xr < 0.0 { -1 } else { xr as isize };
-                if xi < 0 || xi as usize >= w {
-                    l[x] = NONE;
-                    occ[x] = true;
-                    continue;
-                }
-                let dr = r[xi as usize];
-                if dr.is_nan() || (dr - d).abs() > tol {
-                    occ[x] = !dr.is_nan() && dr > d;
-                    l[x] = NONE;
-                }
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2() {
+                // SAFETY: only with AVX2, which the CPU reports.
+                unsafe { lr_row_avx2(l, r, tol, occ) };
+                return;
             }
+            lr_row(l, r, tol, occ, 0);
         });
+}
+
+/// One row of [`left_right_check_into`] from column `from` on, branch-free.
+#[inline(always)]
+fn lr_row(l: &mut [f32], r: &[f32], tol: f32, occ: &mut [bool], from: usize) {
+    let w = l.len();
+    assert!(r.len() == w && occ.len() == w && w > 0);
+    for x in from..w {
+        let d = l[x];
+        // Nearest column, without `round` (a library call on baseline x86-64); false for a
+        // pixel without an estimate (NaN).
+        let xr = x as f32 - d + 0.5;
+        let inside = xr >= 0.0 && xr < w as f32;
+        // SAFETY: 0 <= xr < w, so the truncation is exact and in range (0 elsewhere).
+        let xi = unsafe { if inside { xr } else { 0.0 }.to_int_unchecked::<i32>() } as usize;
+        let dr = r[xi.min(w - 1)];
+        let keep = inside && (dr - d).abs() <= tol;
+        // Rejected: off the right image, or the right view sees a nearer surface there.
+        occ[x] = !d.is_nan() && !keep && (!inside || dr > d);
+        l[x] = if keep { d } else { NONE };
+    }
+}
+
+/// [`lr_row`] eight pixels at a time, the right view read by a gather.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn lr_row_avx2(l: &mut [f32], r: &[f32], tol: f32, occ: &mut [bool]) {
+    use std::arch::x86_64::*;
+    let w = l.len();
+    assert!(r.len() == w && occ.len() == w && w > 0 && w < i32::MAX as usize);
+    let mut x = 0;
+    let (wf, tolv, half) = (
+        _mm256_set1_ps(w as f32),
+        _mm256_set1_ps(tol),
+        _mm256_set1_ps(0.5),
+    );
+    let (zero, abs) = (
+        _mm256_setzero_ps(),
+        _mm256_castsi256_ps(_mm256_set1_epi32(i32::MAX)),
+    );
+    let lane = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+    while x + 8 <= w {
+        // SAFETY: 8 values at x .. x + 8 < w of `l` and `occ`; the gather's indices are
+        // truncations of 0 <= xr < w, or 0 (masked), all inside `r`.
+        unsafe {
+            let d = _mm256_loadu_ps(l.as_ptr().add(x));
+            let xr = _mm256_add_ps(
+                _mm256_sub_ps(_mm256_add_ps(lane, _mm256_set1_ps(x as f32)), d),
+                half,
+            );
+            // Ordered compares: false for NaN (no estimate).
+            let inside = _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(xr, zero),
+                _mm256_cmp_ps::<_CMP_LT_OQ>(xr, wf),
+            );
+            let xi = _mm256_cvttps_epi32(_mm256_and_ps(xr, inside));
+            let dr = _mm256_i32gather_ps::<4>(r.as_ptr(), xi);
+            let diff = _mm256_and_ps(_mm256_sub_ps(dr, d), abs);
+            let keep = _mm256_and_ps(inside, _mm256_cmp_ps::<_CMP_LE_OQ>(diff, tolv));
+            let valid = _mm256_cmp_ps::<_CMP_ORD_Q>(d, d);
+            let reject = _mm256_or_ps(
+                _mm256_andnot_ps(inside, valid),
+                _mm256_cmp_ps::<_CMP_GT_OQ>(dr, d),
+            );
+            let o = _mm256_andnot_ps(keep, _mm256_and_ps(valid, reject));
+            _mm256_storeu_ps(
+                l.as_mut_ptr().add(x),
+                _mm256_blendv_ps(_mm256_set1_ps(NONE), d, keep),
+            );
+            let bits = _mm256_movemask_ps(o) as usize;
+            // Eight bools (0 or 1) from the mask's bits.
+            let bytes = (0..8).fold(0u64, |a, i| a | (((bits >> i) & 1) as u64) << (8 * i));
+            std::ptr::write_unaligned(occ.as_mut_ptr().add(x) as *mut u64, bytes);
+        }
+        x += 8;
+    }
+    lr_row(l, r, tol, occ, x);
 }
 
 /// Removes connected regions (4-neighbours whose disparities differ by at most `max_diff`)
@@ -1784,5 +1849,73 @@ mod tests {
             !occ[4],
             "right view's partner is farther (0 < 2): a mismatch, not occlusion"
         );
+    }
+
+    /// The check as first written, pixel by pixel with early exits: the reference for the
+    /// branch-free and AVX2 rows.
+    fn left_right_reference(l: &mut [f32], r: &[f32], tol: f32, occ: &mut [bool]) {
+        let w = l.len();
+        for x in 0..w {
+            let d = l[x];
+            if d.is_nan() {
+                continue;
+            }
+            let xr = x as f32 - d + 0.5;
+            let xi = if xr < 0.0 { -1 } else { xr as isize };
+            if xi < 0 || xi as usize >= w {
+                l[x] = NONE;
+                occ[x] = true;
+                continue;
+            }
+            let dr = r[xi as usize];
+            if dr.is_nan() || (dr - d).abs() > tol {
+                occ[x] = !dr.is_nan() && dr > d;
+                l[x] = NONE;
+            }
+        }
+    }
+
+    #[test]
+    fn left_right_rows_equal_the_reference() {
+        // Random rows (odd width: a partial block of eight) with holes, disparities beyond
+        // both image edges, negative ones, and right values at exactly the tolerance.
+        let mut seed = 3u64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let w = 77;
+        for _ in 0..200 {
+            let mut l: Vec<f32> = (0..w)
+                .map(|_| match (rnd() * 10.0) as u32 {
+                    0 => NONE,
+                    1 => -1.5,
+                    2 => 90.0,
+                    _ => (rnd() * 40.0 * 4.0).round() / 4.0,
+                })
+                .collect();
+            let r: Vec<f32> = (0..w)
+                .map(|_| match (rnd() * 8.0) as u32 {
+                    0 => NONE,
+                    _ => (rnd() * 40.0 * 4.0).round() / 4.0,
+                })
+                .collect();
+            let (mut want, mut want_occ) = (l.clone(), vec![false; w]);
+            left_right_reference(&mut want, &r, 1.0, &mut want_occ);
+            // The portable row, and the check (AVX2 where the CPU has it).
+            let (mut p, mut p_occ) = (l.clone(), vec![false; w]);
+            lr_row(&mut p, &r, 1.0, &mut p_occ, 0);
+            let occ = left_right_check(&mut l, &r, w, 1.0);
+            let bits = |v: &[f32]| {
+                let nan = |d: &f32| if d.is_nan() { u32::MAX } else { d.to_bits() };
+                v.iter().map(nan).collect::<Vec<_>>()
+            };
+            assert_eq!(bits(&l), bits(&want));
+            assert_eq!(occ, want_occ);
+            assert_eq!(bits(&p), bits(&want));
+            assert_eq!(p_occ, want_occ);
+        }
     }
 }
