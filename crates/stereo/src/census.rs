@@ -84,18 +84,35 @@ fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [
             }
         }
     }
+    // The first comparison of a byte and the first byte of a descriptor are written, the
+    // rest or-ed in: no buffer needs clearing first.
+    if offsets.is_empty() {
+        // A 1x1 window: no comparisons.
+        row.fill(0);
+        return;
+    }
     let mut bytes = vec![0u8; w];
-    row.fill(0);
     for (byte_index, group) in offsets.chunks(8).enumerate() {
-        bytes.fill(0);
         for (bit, &off) in group.iter().enumerate() {
             let nb = &pad[off..][..w];
-            for x in 0..w {
-                bytes[x] |= ((nb[x] < centre[x]) as u8) << bit;
+            if bit == 0 {
+                for x in 0..w {
+                    bytes[x] = (nb[x] < centre[x]) as u8;
+                }
+            } else {
+                for x in 0..w {
+                    bytes[x] |= ((nb[x] < centre[x]) as u8) << bit;
+                }
             }
         }
-        for x in 0..w {
-            row[x] |= (bytes[x] as u64) << (8 * byte_index);
+        if byte_index == 0 {
+            for x in 0..w {
+                row[x] = bytes[x] as u64;
+            }
+        } else {
+            for x in 0..w {
+                row[x] |= (bytes[x] as u64) << (8 * byte_index);
+            }
         }
     }
 }
