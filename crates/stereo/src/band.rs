@@ -540,9 +540,8 @@ impl P2Maps {
                 for m in [&mut *v, &mut *d1, &mut *d2, &mut *hz] {
                     (m[0], m[row - 1]) = (lut[0], lut[0]);
                 }
-                for x in 0..w {
-                    hz[x + 1] = p2(gr[x], gr[x.saturating_sub(1)]);
-                }
+                hz[1] = p2(gr[0], gr[0]);
+                p2_row(&gr[1..], &gr[..w - 1], pen, &mut hz[2..w + 1]);
                 if y == 0 {
                     // No row above: never read (a pass's first row has no steps).
                     for m in [v, d1, d2] {
@@ -551,11 +550,11 @@ impl P2Maps {
                     return;
                 }
                 let gu = &g[(y - 1) * w..y * w];
-                for x in 0..w {
-                    v[x + 1] = p2(gr[x], gu[x]);
-                    d1[x + 1] = p2(gr[x], gu[x.saturating_sub(1)]);
-                    d2[x + 1] = p2(gr[x], gu[(x + 1).min(w - 1)]);
-                }
+                p2_row(gr, gu, pen, &mut v[1..w + 1]);
+                d1[1] = p2(gr[0], gu[0]);
+                p2_row(&gr[1..], &gu[..w - 1], pen, &mut d1[2..w + 1]);
+                p2_row(&gr[..w - 1], &gu[1..], pen, &mut d2[1..w]);
+                d2[w] = p2(gr[w - 1], gu[w - 1]);
             });
     }
 
@@ -583,6 +582,27 @@ impl P2Maps {
                 &self.hz[at(y, 2)],
             ]
         }
+    }
+}
+
+/// `out[i]` = P2 between `a[i]` and `b[i]` (`Penalties::p2_between`), in f32 lanes so that
+/// it vectorises. Exact: P2·γ and γ + |ΔI| are integers below 2^24 and their quotient q is at
+/// most P2 <= 190, so the rounded quotient is off by under 190 · 2^−24 ≈ 1.1e−5, while a q
+/// that is not an integer lies at least 1 / (γ + |ΔI|) >= 1.5e−5 from the integers: the
+/// truncation of the rounded quotient is the integer division's result.
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn p2_row(a: &[u8], b: &[u8], pen: Penalties, out: &mut [u8]) {
+    if pen.p2_gamma == 0 {
+        out.fill(pen.p2 as u8);
+        return;
+    }
+    let num = (pen.p2 as u32 * pen.p2_gamma as u32) as f32;
+    let g = pen.p2_gamma as f32;
+    for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+        let q = num / (g + a.abs_diff(b) as f32);
+        // SAFETY: 0 < q <= P2 <= 190, in range of i32 (and `as` would stop vectorising).
+        let q = unsafe { q.to_int_unchecked::<i32>() };
+        *o = q.max(pen.p1 as i32) as u8;
     }
 }
 
@@ -1418,6 +1438,28 @@ mod tests {
                     };
                     assert_eq!(out[i * K + k], want, "x {x} y {y} k {k}");
                 }
+            }
+        }
+    }
+
+    /// The vectorised P2 equals the integer formula for every pair of intensities, with the
+    /// default penalties and at the limits (P2 190, γ 65535, γ 1, constant P2).
+    #[test]
+    fn p2_rows_equal_the_integer_formula() {
+        let a: Vec<u8> = (0..=255u8).flat_map(|a| [a; 256]).collect();
+        let b: Vec<u8> = (0..256 * 256).map(|i| i as u8).collect();
+        for (p1, p2, p2_gamma) in [(10, 120, 16), (1, 190, 65535), (7, 190, 1), (3, 150, 0)] {
+            let pen = Penalties { p1, p2, p2_gamma };
+            let mut out = vec![0u8; a.len()];
+            p2_row(&a, &b, pen, &mut out);
+            for i in 0..a.len() {
+                assert_eq!(
+                    out[i],
+                    pen.p2_between(a[i], b[i]),
+                    "{pen:?} {} {}",
+                    a[i],
+                    b[i]
+                );
             }
         }
     }
