@@ -134,7 +134,9 @@ pub fn offsets_into(
 /// The band start for a band centred on `centre` (full-resolution disparity), in 0 ..= top.
 #[inline]
 fn band_start(centre: f32, top: i32) -> i32 {
-    ((centre + 0.5).floor() as i32 - (K / 2) as i32).clamp(0, top)
+    // Truncation, not `floor` (a library call on baseline x86-64, once a pixel): the two
+    // differ only below 0, where both starts clamp to 0.
+    ((centre + 0.5) as i32 - (K / 2) as i32).clamp(0, top)
 }
 
 /// Band costs of one row: `out[x * K + k] = popcount(left[x] ^ right[x − o(x) − k])`,
