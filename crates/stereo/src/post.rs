@@ -1033,10 +1033,13 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     crate::with_scratch(&KEYS, |(dq, tmp, vw)| {
         // Fixed-point disparity, shifted into the key's high half.
         dq.clear();
-        dq.par_extend(
-            disp.par_iter()
-                .map(|&d| ((d.max(0.0) * scale + 0.5) as u32).min(65535) << 16),
-        );
+        dq.par_extend(disp.par_iter().map(|&d| {
+            // Clamped in f32, so that the conversion is a plain vector one (a saturating `as
+            // u32` is not); the same values as clamping after it.
+            let q = (d.max(0.0) * scale + 0.5).min(65535.0);
+            // SAFETY: 0 <= q <= 65535 (max and min also map NaN into range).
+            (unsafe { q.to_int_unchecked::<i32>() } as u32) << 16
+        }));
         // Every value is written by the horizontal pass: no need to clear what the last call
         // left, nor (taking a prefix) to zero what a smaller map left.
         if tmp.len() < w * h {
@@ -1091,7 +1094,8 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
             let mut keys = vec![0u32; w];
             wm_row(dt, wt, &mut keys);
             for (o, k) in orow.iter_mut().zip(keys) {
-                *o = (k >> 16) as f32 / scale;
+                // (Through i32: the value fits, and u32 → f32 has no AVX2 instruction.)
+                *o = (k >> 16) as i32 as f32 / scale;
             }
         });
     });
