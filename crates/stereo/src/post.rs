@@ -516,18 +516,36 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
         // Join the runs of rows y − 1 and y wherever a pixel and the one above it agree: the
         // two halves of the map in parallel (each only touches the runs of its rows), then
         // the rows where they meet.
-        let join = |parent: &mut [u32], size: &mut [u32], base: usize, y: usize| {
+        // The components (and so what is cleared) do not depend on the order of the unions
+        // or on repeated ones, so the pixels are first sifted in vector lanes: a union only
+        // where the two agree and the pixel before did not join the same two runs already.
+        let join = |parent: &mut [u32],
+                    size: &mut [u32],
+                    base: usize,
+                    y: usize,
+                    (close, need): &mut (Vec<u8>, Vec<u8>)| {
             let (above, here) = (&run[(y - 1) * w..y * w], &run[y * w..(y + 1) * w]);
             let (da, dh) = (&disp[(y - 1) * w..y * w], &disp[y * w..(y + 1) * w]);
-            let mut last = (NO_RUN, NO_RUN);
-            for x in 0..w {
-                let pair = (above[x], here[x]);
-                if pair.0 == NO_RUN || pair.1 == NO_RUN || pair == last {
-                    continue;
-                }
-                if (dh[x] - da[x]).abs() <= max_diff {
-                    union(parent, size, base, pair.0, pair.1);
-                    last = pair;
+            close.resize(w, 0);
+            need.resize(w, 0);
+            // Both estimates (NaN otherwise: no run) within `max_diff`.
+            for ((c, &a), &b) in close.iter_mut().zip(da).zip(dh) {
+                *c = ((b - a).abs() <= max_diff) as u8;
+            }
+            need[0] = close[0];
+            for x in 1..w {
+                let same = (above[x] == above[x - 1]) & (here[x] == here[x - 1]);
+                need[x] = close[x] & !(close[x - 1] & same as u8) & 1;
+            }
+            for (i, chunk) in need.chunks(8).enumerate() {
+                let mut bits = chunk
+                    .iter()
+                    .enumerate()
+                    .fold(0u64, |a, (j, &v)| a | (v as u64) << (8 * j));
+                while bits != 0 {
+                    let x = 8 * i + bits.trailing_zeros() as usize / 8;
+                    bits &= bits - 1;
+                    union(parent, size, base, above[x], here[x]);
                 }
             }
         };
@@ -536,12 +554,18 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
             let (p_top, p_bottom) = parent.split_at_mut(m * w);
             let (s_top, s_bottom) = size.split_at_mut(m * w);
             rayon::join(
-                || (1..m).for_each(|y| join(p_top, s_top, 0, y)),
-                || (m + 1..h).for_each(|y| join(p_bottom, s_bottom, m * w, y)),
+                || {
+                    let mut masks = Default::default();
+                    (1..m).for_each(|y| join(p_top, s_top, 0, y, &mut masks))
+                },
+                || {
+                    let mut masks = Default::default();
+                    (m + 1..h).for_each(|y| join(p_bottom, s_bottom, m * w, y, &mut masks))
+                },
             );
         }
         if m >= 1 {
-            join(parent, size, 0, m);
+            join(parent, size, 0, m, &mut Default::default());
         }
         // Clear the runs whose component is small (roots read only, so rows in parallel).
         let (parent, size): (&[u32], &[u32]) = (parent, size);
@@ -1547,9 +1571,24 @@ mod tests {
                     }
                 })
                 .collect();
-            for (d, max_size) in [2, 5, 30, 200]
+            // Rows alternately 0.4 x and 0.25 x + 3 (one run each): rows meet only where
+            // 13.3 <= x <= 26.7, after pixels of the same two runs that did not meet.
+            let slopes: Vec<f32> = (0..w * h)
+                .map(|p| {
+                    let (x, y) = ((p % w) as f32, p / w);
+                    let noise = (next() % 100) as f32 / 2000.0;
+                    if next() % 97 == 0 {
+                        NONE
+                    } else if y % 2 == 0 {
+                        0.4 * x + noise
+                    } else {
+                        0.25 * x + 3.0 + noise
+                    }
+                })
+                .collect();
+            for (d, max_size) in [2, 5, 30, 50, 200]
                 .into_iter()
-                .flat_map(|m| [(&blobs, m), (&ramps, m)])
+                .flat_map(|m| [(&blobs, m), (&ramps, m), (&slopes, m)])
             {
                 let (mut a, mut b) = (d.clone(), d.clone());
                 remove_speckles(&mut a, w, h, max_size, 1.0);
