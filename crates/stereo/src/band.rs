@@ -32,6 +32,10 @@ const MID: usize = 16;
 const NEAR: i32 = (MID - 2) as i32;
 /// Index of `min_k L[k]` in a state (beyond every window read from it).
 const MINB: usize = STATE - 1;
+/// Bytes of a pixel's [`Paths`], and the offsets of its diagonal states.
+const PATHS: usize = std::mem::size_of::<Paths>();
+const A: usize = std::mem::offset_of!(Paths, a);
+const B: usize = std::mem::offset_of!(Paths, b);
 /// Sentinel outside a band.
 const BIG: u8 = u8::MAX;
 
@@ -302,11 +306,16 @@ unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
     p1: u8,
     prev: &[Paths],
     cur: &mut [Paths],
+    shifts: &mut [u32],
     orow: &mut [u16],
 ) {
     use std::arch::x86_64::*;
     const { assert!(K == 32) };
     let w = crow.len();
+    assert!(shifts.len() == w);
+    if !FIRST {
+        pack_shifts::<DIAG>(o, op, shifts);
+    }
     let [p2v, p2a, p2b, p2h] = p2;
     assert!(o.len() == w && op.len() == w);
     assert!(p2v.len() >= w && p2a.len() >= w && p2b.len() >= w && p2h.len() >= w);
@@ -347,30 +356,33 @@ unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
             _mm256_broadcastb_epi8(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)))
         };
         let splat = |b: *const u8| _mm256_set1_epi8(*b as i8);
-        // A vertical or diagonal step from state `q` (band start `oq`); writes the new costs
-        // and their minimum to `out` and returns the costs.
-        let step = |c: __m256i, ox: i32, q: *const u8, oq: i32, p2: *const u8, out: *mut u8| {
+        // The window of state `q` seen from a pixel whose band starts `s` above q's (band
+        // indices s − 1 ..= s + K): in the state itself, or for larger shifts in `big_row`
+        // (no overlap) or a copy in `far`, which the next window may overwrite.
+        let window_at = |q: *const u8, s: i32| -> *const u8 {
+            if (-NEAR..=NEAR).contains(&s) {
+                q.offset((MID as i32 + s - 1) as isize)
+            } else if s.abs() > K as i32 {
+                big_row.add(K)
+            } else {
+                // Rare large shifts (this one stalls).
+                let at = far.add(2 * K);
+                let v = _mm256_loadu_si256(q.add(MID) as *const __m256i);
+                _mm256_storeu_si256(at as *mut __m256i, v);
+                at.offset(s as isize - 1) as *const u8
+            }
+        };
+        // A vertical or diagonal step from the window at `pp` (see `window_at`) and the
+        // previous minimum at `mq`; writes the new costs and their minimum to `out` and
+        // returns the costs.
+        let step = |c: __m256i, pp: *const u8, mq: *const u8, p2: *const u8, out: *mut u8| {
             let v = if FIRST {
                 c
             } else {
-                let s = ox - oq;
-                // The window starts one before band index s (see `window`).
-                let (pp, lo) = if (-NEAR..=NEAR).contains(&s) {
-                    let pp = q.add((MID as i32 + s - 1) as usize);
-                    (pp, _mm256_loadu_si256(pp as *const __m256i))
-                } else if s.abs() > K as i32 {
-                    (big_row.add(K), big)
-                } else {
-                    // Rare large shifts: from a copy with more padding (this one stalls).
-                    let at = far.add(2 * K);
-                    let v = _mm256_loadu_si256(q.add(MID) as *const __m256i);
-                    _mm256_storeu_si256(at as *mut __m256i, v);
-                    let pp = at.offset(s as isize - 1) as *const u8;
-                    (pp, _mm256_loadu_si256(pp as *const __m256i))
-                };
+                let lo = _mm256_loadu_si256(pp as *const __m256i);
                 let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
                 let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
-                core(c, lo, mid, hi, splat(q.add(MINB)), splat(p2))
+                core(c, lo, mid, hi, splat(mq), splat(p2))
             };
             _mm256_storeu_si256(out.add(MID) as *mut __m256i, v);
             *out.add(MINB) = hmin(v);
@@ -401,42 +413,69 @@ unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
             let c = _mm256_loadu_si256(crow.get_unchecked(x).as_ptr() as *const __m256i);
             let ox = *o.get_unchecked(x) as i32;
             let out = cur.as_mut_ptr().add(x);
-            // Vertical and diagonals.
-            let vv = step(
-                c,
-                ox,
-                prev.get_unchecked(x).v.as_ptr(),
-                *op.get_unchecked(x) as i32,
+            let (pv2, pa2, pb2) = (
                 p2v.as_ptr().add(x),
-                (*out).v.as_mut_ptr(),
+                p2a.as_ptr().add(x),
+                p2b.as_ptr().add(x),
             );
-            // At the row's ends a diagonal starts afresh (`empty`, minimum 0: the step is the
-            // cost itself, whatever P2).
-            let va = if DIAG {
-                let (qa, oa) = if x == 0 {
-                    (empty.as_ptr(), ox)
+            let (ov, oa, ob) = (
+                (*out).v.as_mut_ptr(),
+                (*out).a.as_mut_ptr(),
+                (*out).b.as_mut_ptr(),
+            );
+            let zero = _mm256_setzero_si256();
+            // Vertical and diagonals (both diagonals skipped without `DIAG`).
+            let sh = if FIRST { 0 } else { *shifts.get_unchecked(x) };
+            let (vv, va, vb) = if FIRST {
+                // Every path starts here (no previous state is read).
+                let n = std::ptr::null();
+                let vv = step(c, n, n, pv2, ov);
+                if DIAG {
+                    (vv, step(c, n, n, pa2, oa), step(c, n, n, pb2, ob))
                 } else {
-                    (
-                        prev.get_unchecked(x - 1).a.as_ptr(),
-                        *op.get_unchecked(x - 1) as i32,
-                    )
-                };
-                step(c, ox, qa, oa, p2a.as_ptr().add(x), (*out).a.as_mut_ptr())
-            } else {
-                _mm256_setzero_si256()
-            };
-            let vb = if DIAG {
-                let (qb, ob) = if x + 1 == w {
-                    (empty.as_ptr(), ox)
+                    (vv, zero, zero)
+                }
+            } else if sh >> 24 == 0 {
+                // The common case: shifts within NEAR, prepared by `pack_shifts`, and the
+                // states at fixed distances from this column's.
+                let q = prev.as_ptr().add(x) as *const u8;
+                let shift = |i: u32| ((sh >> (8 * i)) as u8 as i8) as isize;
+                let at = |q: *const u8, i: u32| q.offset(MID as isize - 1 + shift(i));
+                let vv = step(c, at(q, 0), q.add(MINB), pv2, ov);
+                if DIAG {
+                    let qa = q.sub(PATHS).add(A);
+                    let qb = q.add(PATHS).add(B);
+                    let va = step(c, at(qa, 1), qa.add(MINB), pa2, oa);
+                    let vb = step(c, at(qb, 2), qb.add(MINB), pb2, ob);
+                    (vv, va, vb)
                 } else {
-                    (
-                        prev.get_unchecked(x + 1).b.as_ptr(),
-                        *op.get_unchecked(x + 1) as i32,
-                    )
-                };
-                step(c, ox, qb, ob, p2b.as_ptr().add(x), (*out).b.as_mut_ptr())
+                    (vv, zero, zero)
+                }
             } else {
-                _mm256_setzero_si256()
+                // Large shifts, and the row's ends, where a diagonal starts afresh (`empty`,
+                // minimum 0: the step is the cost itself, whatever P2).
+                let q = prev.get_unchecked(x).v.as_ptr();
+                let s = ox - *op.get_unchecked(x) as i32;
+                let vv = step(c, window_at(q, s), q.add(MINB), pv2, ov);
+                if DIAG {
+                    let (q, s) = if x == 0 {
+                        (empty.as_ptr(), 0)
+                    } else {
+                        let q = prev.get_unchecked(x - 1).a.as_ptr();
+                        (q, ox - *op.get_unchecked(x - 1) as i32)
+                    };
+                    let va = step(c, window_at(q, s), q.add(MINB), pa2, oa);
+                    let (q, s) = if x + 1 == w {
+                        (empty.as_ptr(), 0)
+                    } else {
+                        let q = prev.get_unchecked(x + 1).b.as_ptr();
+                        (q, ox - *op.get_unchecked(x + 1) as i32)
+                    };
+                    let vb = step(c, window_at(q, s), q.add(MINB), pb2, ob);
+                    (vv, va, vb)
+                } else {
+                    (vv, zero, zero)
+                }
             };
             // Horizontal, from the previous pixel in scan order.
             let v = if xs == 0 {
@@ -484,6 +523,48 @@ unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
                 _mm256_storeu_si256(orow.as_mut_ptr().add(x * K + 16 * h) as *mut __m256i, sum);
             }
         }
+    }
+}
+
+/// Per column x of a row: the band shifts of the vertical step and of the diagonal steps
+/// from x − 1 and x + 1 (`o(x) − o'(x)`, `o(x) − o'(x − 1)`, `o(x) − o'(x + 1)`, `o'` the
+/// previous row's band starts) as bytes 0, 1 and 2, and byte 3 set where the pixel takes
+/// the general path in `row_avx2`: a shift beyond [`NEAR`], or (with diagonals) a row end.
+/// Branch-free over the row, so that it vectorises.
+#[inline(always)]
+fn pack_shifts<const DIAG: bool>(o: &[u16], op: &[u16], out: &mut [u32]) {
+    let w = o.len();
+    assert!(op.len() == w && out.len() == w && w > 0);
+    let far = |s: i32| ((s + NEAR) as u32 > 2 * NEAR as u32) as u32;
+    let pack = |sv: i32, sa: i32, sb: i32, edge: bool| {
+        let slow = far(sv) | (DIAG as u32 & (far(sa) | far(sb) | edge as u32));
+        (sv as u8 as u32) | (sa as u8 as u32) << 8 | (sb as u8 as u32) << 16 | slow << 24
+    };
+    // The first column: its own shifts, and (with diagonals) the general path.
+    let o0 = o[0] as i32;
+    out[0] = pack(o0 - op[0] as i32, 0, o0 - op[1.min(w - 1)] as i32, true);
+    if w > 2 {
+        for ((((out, &ox), &left), &above), &right) in out[1..w - 1]
+            .iter_mut()
+            .zip(&o[1..w - 1])
+            .zip(&op[..w - 2])
+            .zip(&op[1..w - 1])
+            .zip(&op[2..])
+        {
+            let ox = ox as i32;
+            *out = pack(
+                ox - above as i32,
+                ox - left as i32,
+                ox - right as i32,
+                false,
+            );
+        }
+    }
+    if w > 1 {
+        // The last column: its own shifts, and (with diagonals) the general path.
+        let ox = o[w - 1] as i32;
+        let s = ox - op[w - 1] as i32;
+        out[w - 1] = pack(s, ox - op[w - 2] as i32, s, true);
     }
 }
 
@@ -638,6 +719,8 @@ pub struct PassState {
     cur: Vec<Paths>,
     /// The horizontal path's states (portable kernels only: AVX2 keeps them in registers).
     hz: Vec<State>,
+    /// The AVX2 row's packed band shifts (`pack_shifts`).
+    shifts: Vec<u32>,
 }
 
 impl std::fmt::Debug for PassState {
@@ -676,6 +759,7 @@ impl PassState {
             prev: vec![paths; w],
             cur: vec![paths; w],
             hz: vec![empty; w],
+            shifts: vec![0; w],
         }
     }
 
@@ -753,7 +837,19 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
             (false, false, true) => row_avx2::<false, false, true>,
         };
         // SAFETY: only with AVX2, which the CPU reports.
-        unsafe { row(crow, (o, op), maps.rows(y, forward), p1, prev, cur, orow) };
+        let shifts = &mut st.shifts[..w];
+        unsafe {
+            row(
+                crow,
+                (o, op),
+                maps.rows(y, forward),
+                p1,
+                prev,
+                cur,
+                shifts,
+                orow,
+            )
+        };
     }
     if !avx2 {
         if ys == 0 {
