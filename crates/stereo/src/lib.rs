@@ -19,6 +19,7 @@ pub mod sgm;
 use deepfly_core::FrameSize;
 use deepfly_core::disparity::{DisparityMap, NormaliseConfig, normalise};
 use image::GrayImage;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -460,15 +461,13 @@ impl Matcher {
         let occluded = &mut self.occluded;
         post::left_right_check_into(disp, &self.wta.right, w, cfg.lr_tolerance, occluded);
         post::remove_speckles(disp, w, h, cfg.speckle_size, cfg.speckle_diff);
-        let mut matched = 0;
+        // (In parallel: the rest of the stage is.)
         let confidence: Vec<f32> = disp
-            .iter()
+            .par_iter()
             .zip(&self.wta.margin)
-            .map(|(d, m)| {
-                matched += !d.is_nan() as usize;
-                if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) }
-            })
+            .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
             .collect();
+        let matched = disp.par_iter().filter(|d| !d.is_nan()).count();
         let matched_mask: Vec<bool> = if cfg.refine {
             disp.iter().map(|d| !d.is_nan()).collect()
         } else {
