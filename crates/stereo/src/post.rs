@@ -629,21 +629,43 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
 /// [`fill`], choosing the holes' values eight at a time with AVX2 where `avx2` (the CPU
 /// must have it) and with the portable lanes otherwise (same results).
 fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool) {
-    if disp.iter().all(|d| d.is_nan()) {
+    // The holes' columns row by row (the candidate tables are in this order), rows in
+    // parallel: counted, then written into their rows' parts of one list.
+    let counts: Vec<usize> = disp
+        .par_chunks(w.max(1))
+        .map(|row| row.iter().filter(|d| d.is_nan()).count())
+        .collect();
+    let total: usize = counts.iter().sum();
+    if total == disp.len() {
+        // No estimate at all.
         disp.fill(0.0);
         return;
     }
-    // The holes' columns row by row (the candidate tables are in this order).
-    let mut hole_x = Vec::new();
-    let mut row_start = Vec::with_capacity(h + 1);
-    for row in disp.chunks_exact(w) {
-        row_start.push(hole_x.len());
-        hole_x.extend((0..w as u32).filter(|&x| row[x as usize].is_nan()));
-    }
-    row_start.push(hole_x.len());
-    if hole_x.is_empty() {
+    if total == 0 {
         return;
     }
+    let mut row_start = Vec::with_capacity(h + 1);
+    row_start.push(0);
+    for c in &counts {
+        row_start.push(row_start.last().expect("one start") + c);
+    }
+    let mut hole_x = vec![0u32; total];
+    let mut parts = Vec::with_capacity(h);
+    let mut rest = hole_x.as_mut_slice();
+    for &c in &counts {
+        let (part, tail) = rest.split_at_mut(c);
+        parts.push(part);
+        rest = tail;
+    }
+    parts
+        .into_par_iter()
+        .zip(disp.par_chunks(w))
+        .for_each(|(part, row)| {
+            let holes = (0..w as u32).filter(|&x| row[x as usize].is_nan());
+            for (p, x) in part.iter_mut().zip(holes) {
+                *p = x;
+            }
+        });
     // The six sweeps that cross rows, in parallel; `carry[x]` is the last estimate met on the
     // line through x. A row of carries is computed branch-free (holes are NaN, so they keep
     // the carried value), then read at the row's holes into the sweep's candidates. (The two
