@@ -455,9 +455,10 @@ impl Matcher {
         }
         t.wta_ms = ms(t4);
         let t5 = Instant::now();
+        // The left map becomes the working copy (no copy made: the next WTA rewrites every
+        // value of the buffer it gets back).
+        std::mem::swap(&mut self.disp, &mut self.wta.left);
         let disp = &mut self.disp;
-        disp.clear();
-        disp.extend_from_slice(&self.wta.left);
         let occluded = &mut self.occluded;
         post::left_right_check_into(disp, &self.wta.right, w, cfg.lr_tolerance, occluded);
         post::remove_speckles(disp, w, h, cfg.speckle_size, cfg.speckle_diff);

@@ -2,7 +2,7 @@
 //! disparities), a real scene as a regression guard, and bad inputs.
 
 use deepfly_stereo::eval::{Scene, load_grey, score};
-use deepfly_stereo::{SgmConfig, StereoError, match_rectified};
+use deepfly_stereo::{Matcher, SgmConfig, StereoError, match_rectified};
 use image::GrayImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -110,6 +110,30 @@ fn constant_shift_to_sub_pixel() {
             "95th percentile error {} ({cfg:?})",
             pct(&e, 0.95)
         );
+    }
+}
+
+/// A kept matcher (its working memory reused, buffers swapped between calls) gives what a
+/// fresh one gives, bit for bit, when the size changes between pairs and back.
+#[test]
+fn a_kept_matcher_equals_a_fresh_one_across_sizes() {
+    let t = Texture::new(5, 200, 100);
+    let (left, right) = (image(|x, y| t.at(x, y)), image(|x, y| t.at(x + 2.0, y)));
+    let crop = |img: &GrayImage| image::imageops::crop_imm(img, 30, 20, 250, 140).to_image();
+    let pairs = [
+        (left.clone(), right.clone()),
+        (crop(&left), crop(&right)),
+        (left, right),
+    ];
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for cfg in configs() {
+        let mut kept = Matcher::new(cfg).unwrap();
+        for (l, r) in &pairs {
+            let a = kept.run(l, r).unwrap();
+            let b = Matcher::new(cfg).unwrap().run(l, r).unwrap();
+            assert_eq!(bits(&a.disparity.data), bits(&b.disparity.data), "{cfg:?}");
+            assert_eq!(bits(&a.confidence), bits(&b.confidence), "{cfg:?}");
+        }
     }
 }
 
