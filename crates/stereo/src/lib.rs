@@ -340,6 +340,20 @@ impl Matcher {
         left: &GrayImage,
         right: &GrayImage,
     ) -> Result<StereoOutput, StereoError> {
+        // Called from outside rayon's pool, the whole match moves into it once: each of the
+        // stages' parallel loops would otherwise hand its work to the pool and block until
+        // woken (a futex round trip, and the workers' sleep, per loop).
+        if rayon::current_thread_index().is_none() {
+            return rayon::scope(|_| self.run_in_pool(left, right));
+        }
+        self.run_in_pool(left, right)
+    }
+
+    fn run_in_pool(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+    ) -> Result<StereoOutput, StereoError> {
         check_pair(left, right)?;
         let cfg = self.cfg;
         let (w, h) = (left.width() as usize, left.height() as usize);
