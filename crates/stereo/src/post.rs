@@ -691,7 +691,12 @@ fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool
 
 /// One of [`fill`]'s sweeps across rows in direction `(dx, dy)`: for each hole (`hole_x`,
 /// rows starting at `row_start`), the last estimate met on the line through it.
-#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
 fn sweep(
     src: &[f32],
     w: usize,
@@ -1178,7 +1183,12 @@ fn wm_weight(a: u8, b: u8, sigma: f32) -> u32 {
 }
 
 /// `out[i]` = the weight between `a[i]` and `b[i]`, in f32 lanes.
-#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
 fn pair_weights(a: &[u8], b: &[u8], sigma: f32, out: &mut [u32]) {
     for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
         *o = wm_weight(a, b, sigma);
@@ -1186,9 +1196,97 @@ fn pair_weights(a: &[u8], b: &[u8], sigma: f32, out: &mut [u32]) {
 }
 
 /// One row of the 9-tap weighted median: `dt[k][x]` is tap k's disparity key (high half) for
-/// pixel x and `wt[k][x]` its weight; writes the median's key.
-#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+/// pixel x and `wt[k][x]` its weight; writes the median's key. Sixteen pixels at a time with
+/// AVX-512 (written out: the compiler's own 16-lane version of the loop below came out
+/// scalar), else the loop below, vectorised by the compiler.
 fn wm_row(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") && orow.len() >= 16 {
+        // SAFETY: only with AVX-512 F, which the CPU reports.
+        unsafe { wm_row_avx512(dt, wt, orow) };
+        return;
+    }
+    wm_row_auto(dt, wt, orow)
+}
+
+/// [`wm_row`] with AVX-512, for rows of at least 16 pixels: [`weighted_median9_keys`] on
+/// 16 u32 lanes; the last block overlaps the one before (each pixel's median depends on its
+/// own taps only, so pixels done twice get the same value twice).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
+    use std::arch::x86_64::*;
+    const L: usize = 16;
+    let w = orow.len();
+    assert!(w >= L && dt.iter().all(|t| t.len() == w) && wt.iter().all(|t| t.len() == w));
+    let high = _mm512_set1_epi32(0xFFFF_0000u32 as i32);
+    let low = _mm512_set1_epi32(0xFFFF);
+    let mut x = 0;
+    loop {
+        let x0 = x.min(w - L);
+        // SAFETY: 16 u32 at x0 <= w − 16 of slices w long (asserted).
+        let mut k: [__m512i; 9] = std::array::from_fn(|i| unsafe {
+            let d = _mm512_loadu_si512(dt[i].as_ptr().add(x0) as *const _);
+            let wv = _mm512_loadu_si512(wt[i].as_ptr().add(x0) as *const _);
+            _mm512_or_si512(_mm512_and_si512(d, high), wv)
+        });
+        macro_rules! net {
+            ($(($a:literal, $b:literal)),*) => { $(
+                let (p, q) = (k[$a], k[$b]);
+                k[$a] = _mm512_min_epu32(p, q);
+                k[$b] = _mm512_max_epu32(p, q);
+            )* };
+        }
+        // SORT9, pair by pair (as in `weighted_median9_keys`).
+        net!(
+            (0, 1),
+            (3, 4),
+            (6, 7),
+            (1, 2),
+            (4, 5),
+            (7, 8),
+            (0, 1),
+            (3, 4),
+            (6, 7),
+            (0, 3),
+            (3, 6),
+            (0, 3),
+            (1, 4),
+            (4, 7),
+            (1, 4),
+            (2, 5),
+            (5, 8),
+            (2, 5),
+            (1, 3),
+            (5, 7),
+            (2, 6),
+            (4, 6),
+            (2, 4),
+            (2, 3),
+            (5, 6)
+        );
+        let total = k.iter().fold(_mm512_setzero_si512(), |t, &v| {
+            _mm512_add_epi32(t, _mm512_and_si512(v, low))
+        });
+        // The first key whose cumulative weight reaches half the total.
+        let (mut acc, mut out, mut found) = (_mm512_setzero_si512(), k[8], 0 as __mmask16);
+        for &v in &k {
+            acc = _mm512_add_epi32(acc, _mm512_and_si512(v, low));
+            let hit = _mm512_cmpge_epu32_mask(_mm512_slli_epi32::<1>(acc), total) & !found;
+            out = _mm512_mask_mov_epi32(out, hit, v);
+            found |= hit;
+        }
+        // SAFETY: as the loads.
+        unsafe { _mm512_storeu_si512(orow.as_mut_ptr().add(x0) as *mut _, out) };
+        if x0 + L == w {
+            break;
+        }
+        x += L;
+    }
+}
+
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+fn wm_row_auto(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
     const L: usize = 8;
     let w = orow.len();
     assert!(dt.iter().all(|t| t.len() == w) && wt.iter().all(|t| t.len() == w));
@@ -1801,7 +1899,8 @@ mod tests {
             rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
             rng >> 16
         };
-        for (w, h) in [(23, 17), (70, 9)] {
+        // (Rows of 9, 16, 23 and 70: under one AVX-512 block, one, one and a part, several.)
+        for (w, h) in [(23, 17), (70, 9), (9, 6), (16, 5)] {
             let img: Vec<u8> = (0..w * h).map(|_| (next() % 256) as u8).collect();
             let disp: Vec<f32> = (0..w * h).map(|_| (next() % 4000) as f32 / 64.0).collect();
             let mut got = vec![0.0; w * h];
