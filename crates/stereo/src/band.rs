@@ -673,7 +673,12 @@ impl P2Maps {
 /// most P2 <= 190, so the rounded quotient is off by under 190 · 2^−24 ≈ 1.1e−5, while a q
 /// that is not an integer lies at least 1 / (γ + |ΔI|) >= 1.5e−5 from the integers: the
 /// truncation of the rounded quotient is the integer division's result.
-#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
 fn p2_row(a: &[u8], b: &[u8], pen: Penalties, out: &mut [u8]) {
     if pen.p2_gamma == 0 {
         out.fill(pen.p2 as u8);
@@ -1312,8 +1317,250 @@ impl RightWindow {
     }
 }
 
+/// Band index per u16 lane (0 .. K), for the AVX-512 WTA.
+#[cfg(target_arch = "x86_64")]
+static LANES: [u16; K] = {
+    let mut t = [0u16; K];
+    let mut k = 0;
+    while k < K {
+        t[k] = k as u16;
+        k += 1;
+    }
+    t
+};
+
+/// Lane permutations of the AVX-512 WTA: `REVERSED[j] = K − 1 − j`, and `DOWN[j] = j + 1`
+/// (lane K takes the first lane of the second operand).
+#[cfg(target_arch = "x86_64")]
+static REVERSED: [u16; K] = {
+    let mut t = [0u16; K];
+    let mut k = 0;
+    while k < K {
+        t[k] = (K - 1 - k) as u16;
+        k += 1;
+    }
+    t
+};
+#[cfg(target_arch = "x86_64")]
+static DOWN: [u16; K] = {
+    let mut t = [0u16; K];
+    let mut k = 0;
+    while k < K {
+        t[k] = (k + 1) as u16;
+        k += 1;
+    }
+    t
+};
+
+/// The minimum of 32 u16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+#[inline]
+fn hmin_u16x32(v: std::arch::x86_64::__m512i) -> u16 {
+    use std::arch::x86_64::*;
+    let m = _mm256_min_epu16(_mm512_castsi512_si256(v), _mm512_extracti64x4_epi64::<1>(v));
+    let m = _mm_min_epu16(_mm256_castsi256_si128(m), _mm256_extracti128_si256::<1>(m));
+    _mm_extract_epi16::<0>(_mm_minpos_epu16(m)) as u16
+}
+
+/// [`wta_pixel`] with AVX-512 (the band is one register of 32 u16, the lanes outside the
+/// image and the best's neighbours are masked with mask registers); also returns the sums.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+#[inline]
+unsafe fn wta_pixel_avx512(
+    f: &[u16],
+    b: &[u16],
+    valid: usize,
+    s: &mut [u16; K],
+) -> (u16, usize, u16, std::arch::x86_64::__m512i) {
+    use std::arch::x86_64::*;
+    const { assert!(K == 32) };
+    assert!(f.len() >= K && b.len() >= K && (1..=K).contains(&valid));
+    // SAFETY: loads of 32 u16 from `f`, `b` (>= 32 values each) and the 32-lane tables, a
+    // store of 32 into `s`; AVX-512 F/BW/VL is enabled here and checked by the caller.
+    unsafe {
+        let ones = _mm512_set1_epi16(-1);
+        // Lanes at k >= valid look outside the image: all ones, no candidate.
+        let inside: __mmask32 = (u32::MAX >> (K - valid)) as __mmask32;
+        let v = _mm512_mask_add_epi16(
+            ones,
+            inside,
+            _mm512_loadu_si512(f.as_ptr() as *const _),
+            _mm512_loadu_si512(b.as_ptr() as *const _),
+        );
+        _mm512_storeu_si512(s.as_mut_ptr() as *mut _, v);
+        // Keys `(sum << 5) | k`, as in `wta_pixel_avx2`.
+        let lane = _mm512_loadu_si512(LANES.as_ptr() as *const _);
+        let kmin = hmin_u16x32(_mm512_or_si512(_mm512_slli_epi16::<5>(v), lane));
+        let (best, bk) = (kmin >> 5, (kmin & 31) as usize);
+        // The best and both its neighbours masked out (bits bk − 1 ..= bk + 1).
+        let near = ((7u64 << bk) >> 1) as u32 as __mmask32;
+        let second = hmin_u16x32(_mm512_mask_mov_epi16(v, near, ones));
+        (best, bk, second, v)
+    }
+}
+
+/// [`RightWindow`] in one AVX-512 register each for the sums and the disparities.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct RightWindow512 {
+    c: std::arch::x86_64::__m512i,
+    d: std::arch::x86_64::__m512i,
+    at: usize,
+    open: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl RightWindow512 {
+    fn new() -> Self {
+        // SAFETY: all-zero bits are a valid __m512i (a plain 64-byte vector).
+        let z: std::arch::x86_64::__m512i = unsafe { std::mem::zeroed() };
+        Self {
+            c: z,
+            d: z,
+            at: 0,
+            open: false,
+        }
+    }
+
+    /// Moves the window to start at column `at` ([`RightWindow::place`]).
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    #[inline]
+    fn place(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
+        use std::arch::x86_64::*;
+        if self.open && at == self.at {
+            return;
+        }
+        if self.open && at == self.at + 1 {
+            // Column `self.at` is final; everything moves down one slot and the column
+            // entering at the top brings what memory holds for it.
+            best_r[self.at] = _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.c)) as u16;
+            d_r[self.at] = _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.d)) as u16;
+            let top = at + K - 1;
+            // SAFETY: a load of the 32-lane table.
+            let down = unsafe { _mm512_loadu_si512(DOWN.as_ptr() as *const _) };
+            let entering = |v: u16| _mm512_zextsi128_si512(_mm_cvtsi32_si128(v as i32));
+            self.c = _mm512_permutex2var_epi16(self.c, down, entering(best_r[top]));
+            self.d = _mm512_permutex2var_epi16(self.d, down, entering(d_r[top]));
+            self.at = at;
+            return;
+        }
+        // By value: a window whose address escaped into a call would live in memory, and
+        // its masked updates would then be masked stores, which the next pixel's loads
+        // cannot forward from (a stall per pixel).
+        let mut moved = RightWindow512 { ..*self };
+        moved.reload(at, best_r, d_r);
+        *self = moved;
+    }
+
+    /// The rare move: write the window back and load it at `at`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    #[inline(never)]
+    fn reload(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
+        use std::arch::x86_64::*;
+        self.flush(best_r, d_r);
+        assert!(at + K <= best_r.len() && at + K <= d_r.len());
+        // SAFETY: 32 u16 at `at` .. `at` + 32, inside both slices (checked).
+        unsafe {
+            self.c = _mm512_loadu_si512(best_r.as_ptr().add(at) as *const _);
+            self.d = _mm512_loadu_si512(d_r.as_ptr().add(at) as *const _);
+        }
+        self.at = at;
+        self.open = true;
+    }
+
+    /// Writes the window back to memory.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    #[inline]
+    fn flush(&mut self, best_r: &mut [u16], d_r: &mut [u16]) {
+        use std::arch::x86_64::*;
+        if !self.open {
+            return;
+        }
+        let at = self.at;
+        assert!(at + K <= best_r.len() && at + K <= d_r.len());
+        // SAFETY: 32 u16 at `at` .. `at` + 32, inside both slices (checked).
+        unsafe {
+            _mm512_storeu_si512(best_r.as_mut_ptr().add(at) as *mut _, self.c);
+            _mm512_storeu_si512(d_r.as_mut_ptr().add(at) as *mut _, self.d);
+        }
+        self.open = false;
+    }
+
+    /// [`right_window`] on the window, from the pixel's sums `s`: slot `j` takes band index
+    /// `K − 1 − j`; ties keep the old value.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    #[inline]
+    fn update(&mut self, s: std::arch::x86_64::__m512i, o: usize) {
+        use std::arch::x86_64::*;
+        // SAFETY: loads of the 32-lane tables.
+        let (rev, lane) = unsafe {
+            (
+                _mm512_loadu_si512(REVERSED.as_ptr() as *const _),
+                _mm512_loadu_si512(LANES.as_ptr() as *const _),
+            )
+        };
+        let nb = _mm512_min_epu16(_mm512_permutexvar_epi16(rev, s), self.c);
+        let keep = _mm512_cmpeq_epu16_mask(nb, self.c);
+        let dvec = _mm512_sub_epi16(_mm512_set1_epi16((o + K - 1) as i16), lane);
+        self.c = nb;
+        self.d = _mm512_mask_blend_epi16(keep, dvec, self.d);
+    }
+}
+
+/// The WTA's kernels: the band as 32 u16 lanes in one AVX-512 register, in two AVX2
+/// registers, or portable code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WtaKernel {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl WtaKernel {
+    /// The widest kernel this CPU runs.
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") && has!("avx512bw") && has!("avx512vl") {
+                return WtaKernel::Avx512;
+            }
+            if has!("avx2") {
+                return WtaKernel::Avx2;
+            }
+        }
+        WtaKernel::Portable
+    }
+
+    /// Every kernel this CPU runs (the tests hold them equal).
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        #[allow(unused_mut)]
+        let mut v = vec![WtaKernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                v.push(WtaKernel::Avx2);
+            }
+            if WtaKernel::detect() == WtaKernel::Avx512 {
+                v.push(WtaKernel::Avx512);
+            }
+        }
+        v
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
-#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
 fn wta_row(
     f: &[u16],
     b: &[u16],
@@ -1324,17 +1571,14 @@ fn wta_row(
     rrow: &mut [f32],
     mrow: &mut [f32],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
-    wta_row_with(avx2, f, b, off, d_count, uniqueness, lrow, rrow, mrow)
+    let kernel = WtaKernel::detect();
+    wta_row_with(kernel, f, b, off, d_count, uniqueness, lrow, rrow, mrow)
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn wta_row_with(
-    avx2: bool,
+    kernel: WtaKernel,
     f: &[u16],
     b: &[u16],
     off: &[u16],
@@ -1353,6 +1597,8 @@ fn wta_row_with(
     let mut s = [0u16; K];
     #[cfg(target_arch = "x86_64")]
     let mut win = RightWindow::new();
+    #[cfg(target_arch = "x86_64")]
+    let mut win512 = RightWindow512::new();
     for x in 0..w {
         let (fo, bo) = (&f[x * K..(x + 1) * K], &b[x * K..(x + 1) * K]);
         // The other pass's row comes from memory (it was written long before): fetch ahead.
@@ -1373,28 +1619,31 @@ fn wta_row_with(
         if valid == 0 {
             continue;
         }
-        #[cfg(target_arch = "x86_64")]
-        let (best, bk, second) = if avx2 {
-            // SAFETY: only with AVX2, which the CPU reports.
-            unsafe { wta_pixel_avx2(fo, bo, valid, &mut s) }
-        } else {
-            wta_pixel(fo, bo, valid, &mut s)
-        };
-        #[cfg(not(target_arch = "x86_64"))]
-        let (best, bk, second) = wta_pixel(fo, bo, valid, &mut s);
         // The window's first slot, column x − o − (K − 1), sits at x + 1 − o.
         let at = x + 1 - o;
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY (both calls): only with AVX2, which the CPU reports.
-            unsafe {
+        let (best, bk, second) = match kernel {
+            // SAFETY (all three calls): only with AVX-512 F/BW/VL, which the CPU reports.
+            #[cfg(target_arch = "x86_64")]
+            WtaKernel::Avx512 => unsafe {
+                let (best, bk, second, v) = wta_pixel_avx512(fo, bo, valid, &mut s);
+                win512.place(at, &mut best_r, &mut d_r);
+                win512.update(v, o);
+                (best, bk, second)
+            },
+            // SAFETY (all three calls): only with AVX2, which the CPU reports.
+            #[cfg(target_arch = "x86_64")]
+            WtaKernel::Avx2 => unsafe {
+                let r = wta_pixel_avx2(fo, bo, valid, &mut s);
                 win.place(at, &mut best_r, &mut d_r);
                 win.update(&s, o);
+                r
+            },
+            WtaKernel::Portable => {
+                let r = wta_pixel(fo, bo, valid, &mut s);
+                right_window(&s, o, &mut best_r[at..at + K], &mut d_r[at..at + K]);
+                r
             }
-        }
-        if !avx2 {
-            right_window(&s, o, &mut best_r[at..at + K], &mut d_r[at..at + K]);
-        }
+        };
         let m = second.saturating_sub(best) as f32 / best.max(1) as f32;
         mrow[x] = m;
         // A minimum on the band's edge is the edge of the search, not of the costs, unless the
@@ -1413,10 +1662,12 @@ fn wta_row_with(
         }
         lrow[x] = dsub;
     }
+    // SAFETY (both): only with the instructions the CPU reports.
     #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: only with AVX2, which the CPU reports.
-        unsafe { win.flush(&mut best_r, &mut d_r) };
+    match kernel {
+        WtaKernel::Avx512 => unsafe { win512.flush(&mut best_r, &mut d_r) },
+        WtaKernel::Avx2 => unsafe { win.flush(&mut best_r, &mut d_r) },
+        WtaKernel::Portable => {}
     }
     for (r, &d) in rrow.iter_mut().zip(&d_r[K..]) {
         *r = if d == u16::MAX { NONE } else { d as f32 };
@@ -1613,21 +1864,42 @@ mod tests {
 
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn avx2_wta_pixel_equals_the_portable_one() {
-        if !std::arch::is_x86_feature_detected!("avx2") {
-            eprintln!("skipped: this CPU has no AVX2");
+    fn simd_wta_pixels_equal_the_portable_one() {
+        let kernels = WtaKernel::available();
+        if kernels.len() == 1 {
+            eprintln!("skipped: this CPU has neither AVX2 nor AVX-512");
             return;
         }
         let mut seed = 5u64;
-        for _ in 0..500 {
+        for i in 0..2000 {
             let f: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
-            let g: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
-            let valid = (lcg(&mut seed) as usize % K) + 1;
+            let mut g: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
+            if i % 4 == 0 {
+                // Ties: the first index must win, and the second best may equal the best.
+                let t = lcg(&mut seed) as usize % K;
+                g[t] = g[(t + 7) % K]
+                    .wrapping_add(f[(t + 7) % K])
+                    .wrapping_sub(f[t]);
+            }
+            // Every count of valid indices, the whole band included.
+            let valid = i % K + 1;
             let (mut sa, mut sb) = ([0u16; K], [0u16; K]);
             let ra = wta_pixel(&f, &g, valid, &mut sa);
-            // SAFETY: AVX2 checked above.
-            let rb = unsafe { wta_pixel_avx2(&f, &g, valid, &mut sb) };
-            assert_eq!((ra, sa), (rb, sb));
+            for &k in &kernels[1..] {
+                sb.fill(0);
+                // SAFETY: each kernel is one the CPU reports.
+                let rb = unsafe {
+                    match k {
+                        WtaKernel::Avx2 => wta_pixel_avx2(&f, &g, valid, &mut sb),
+                        WtaKernel::Avx512 => {
+                            let (b, k, s, _) = wta_pixel_avx512(&f, &g, valid, &mut sb);
+                            (b, k, s)
+                        }
+                        WtaKernel::Portable => unreachable!(),
+                    }
+                };
+                assert_eq!((ra, sa), (rb, sb), "{k:?}, valid {valid}");
+            }
         }
     }
 
@@ -1784,7 +2056,7 @@ mod tests {
     }
 
     #[test]
-    fn avx2_wta_rows_equal_the_portable_ones() {
+    fn simd_wta_rows_equal_the_portable_ones() {
         // Rows with band starts that stay, step by one or two, and jump both ways, so the
         // right view's register window slides, reloads and meets the left edge.
         let w = 300;
@@ -1800,16 +2072,14 @@ mod tests {
                 })
                 .collect();
             let mut outs = Vec::new();
-            for avx2 in [false, true] {
-                #[cfg(target_arch = "x86_64")]
-                let avx2 = avx2 && std::arch::is_x86_feature_detected!("avx2");
-                #[cfg(not(target_arch = "x86_64"))]
-                let avx2 = avx2 && false;
+            for kernel in WtaKernel::available() {
                 let (mut l, mut r, mut m) = (vec![0.0; w], vec![0.0; w], vec![0.0; w]);
-                wta_row_with(avx2, &f, &b, &off, 92, 0.05, &mut l, &mut r, &mut m);
+                wta_row_with(kernel, &f, &b, &off, 92, 0.05, &mut l, &mut r, &mut m);
                 outs.push([l, r, m].map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()));
             }
-            assert_eq!(outs[0], outs[1]);
+            for o in &outs[1..] {
+                assert_eq!(&outs[0], o);
+            }
             // Not vacuous: the right view has estimates.
             assert!(
                 outs[0][1]

@@ -71,7 +71,12 @@ pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u
 
 /// One row of census descriptors, built a byte (8 comparisons) at a time over the whole row —
 /// u8 comparisons vectorise 32 to an AVX2 register — and then put together into u64s.
-#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
 fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [u64]) {
     let w = row.len();
     let centre = &pad[(y + ry) * pw + rx..][..w];
