@@ -1352,52 +1352,226 @@ static DOWN: [u16; K] = {
     t
 };
 
-/// The minimum of 32 u16 lanes.
+/// Per pixel of a block of 16, the minimum of its 32 u16 lanes, in 16 u32 lanes (pixel i in
+/// lane i): a reduction of all sixteen at once, halving every vector's lanes at each level
+/// and packing two pixels' halves into one vector, so that the 16 minima take 50
+/// instructions, not 16 chains of 8.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 #[inline]
-fn hmin_u16x32(v: std::arch::x86_64::__m512i) -> u16 {
+fn min16_of_32(v: &[std::arch::x86_64::__m512i; 16]) -> std::arch::x86_64::__m512i {
     use std::arch::x86_64::*;
-    let m = _mm256_min_epu16(_mm512_castsi512_si256(v), _mm512_extracti64x4_epi64::<1>(v));
-    let m = _mm_min_epu16(_mm256_castsi256_si128(m), _mm256_extracti128_si256::<1>(m));
-    _mm_extract_epi16::<0>(_mm_minpos_epu16(m)) as u16
+    // The levels leave pixel j's minimum in dword 4 (j % 4) + j / 4; reading the input in
+    // that (self-inverse) order puts pixel i in dword i.
+    let at = |j: usize| v[4 * (j % 4) + j / 4];
+    // 256-bit halves of pixel pairs (each half: one pixel, 16 lanes).
+    let c: [__m512i; 8] = std::array::from_fn(|j| {
+        let (a, b) = (at(2 * j), at(2 * j + 1));
+        _mm512_min_epu16(
+            _mm512_shuffle_i64x2::<0x44>(a, b),
+            _mm512_shuffle_i64x2::<0xEE>(a, b),
+        )
+    });
+    // 128-bit lanes, one pixel each (8 lanes).
+    let d: [__m512i; 4] = std::array::from_fn(|j| {
+        let (a, b) = (c[2 * j], c[2 * j + 1]);
+        _mm512_min_epu16(
+            _mm512_shuffle_i64x2::<0x88>(a, b),
+            _mm512_shuffle_i64x2::<0xDD>(a, b),
+        )
+    });
+    // Quadwords, one pixel each (4 lanes).
+    let e: [__m512i; 2] = std::array::from_fn(|j| {
+        let (a, b) = (d[2 * j], d[2 * j + 1]);
+        _mm512_min_epu16(_mm512_unpacklo_epi64(a, b), _mm512_unpackhi_epi64(a, b))
+    });
+    // Dwords, one pixel each (2 lanes).
+    let (a, b) = (_mm512_castsi512_ps(e[0]), _mm512_castsi512_ps(e[1]));
+    let f = _mm512_min_epu16(
+        _mm512_castps_si512(_mm512_shuffle_ps::<0x88>(a, b)),
+        _mm512_castps_si512(_mm512_shuffle_ps::<0xDD>(a, b)),
+    );
+    _mm512_and_si512(
+        _mm512_min_epu16(f, _mm512_srli_epi32::<16>(f)),
+        _mm512_set1_epi32(0xFFFF),
+    )
 }
 
-/// [`wta_pixel`] with AVX-512 (the band is one register of 32 u16, the lanes outside the
-/// image and the best's neighbours are masked with mask registers); also returns the sums.
+/// [`wta_row_with`] with AVX-512, 16 pixels at a time: each pixel's 32 sums are one
+/// register (out-of-image lanes masked to all ones), the best keys and the best away from
+/// the best's neighbours of all 16 come from [`min16_of_32`], and the margin, the edge tests
+/// and the sub-pixel fit run in 16 f32 lanes — the same operations in the same order as the
+/// portable code, so the same bits. The right view's window ([`RightWindow512`]) is updated
+/// pixel by pixel, in order.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-#[inline]
-unsafe fn wta_pixel_avx512(
+#[allow(clippy::too_many_arguments)]
+unsafe fn wta_row_avx512(
     f: &[u16],
     b: &[u16],
-    valid: usize,
-    s: &mut [u16; K],
-) -> (u16, usize, u16, std::arch::x86_64::__m512i) {
+    off: &[u16],
+    d_count: usize,
+    uniqueness: f32,
+    lrow: &mut [f32],
+    rrow: &mut [f32],
+    mrow: &mut [f32],
+) {
     use std::arch::x86_64::*;
     const { assert!(K == 32) };
-    assert!(f.len() >= K && b.len() >= K && (1..=K).contains(&valid));
-    // SAFETY: loads of 32 u16 from `f`, `b` (>= 32 values each) and the 32-lane tables, a
-    // store of 32 into `s`; AVX-512 F/BW/VL is enabled here and checked by the caller.
+    const N: usize = 16;
+    // Pixels ahead of the one in hand that the other pass's sums are fetched for.
+    const PREFETCH: usize = 16;
+    let w = lrow.len();
+    assert!(f.len() >= w * K && b.len() >= w * K && off.len() >= w);
+    assert!(rrow.len() == w && mrow.len() == w && d_count < 1 << 15);
+    let mut best_r = vec![u16::MAX; w + K];
+    let mut d_r = vec![u16::MAX; w + K];
+    let mut win = RightWindow512::new();
+    // The block's sums, pixel by pixel, with a spare row: the sub-pixel gathers read 32 bits
+    // at u16 index bk + 1 <= 31, two bytes past a row.
+    #[repr(C, align(64))]
+    struct Sums([[u16; K]; N + 1]);
+    let mut sums = Sums([[u16::MAX; K]; N + 1]);
+    // SAFETY (whole block): loads of 32 u16 at x · K of `f` and `b` for x < w (asserted
+    // lengths), of the 32-lane tables, and of the block's sums; gathers inside `sums` (masked
+    // to the lanes that read bk − 1 >= 0 and bk + 1 <= 31); stores of at most 16 lanes at x0 of
+    // the rows (masked to the n pixels left); AVX-512 F/BW/VL is enabled here and checked by
+    // the caller.
     unsafe {
         let ones = _mm512_set1_epi16(-1);
-        // Lanes at k >= valid look outside the image: all ones, no candidate.
-        let inside: __mmask32 = (u32::MAX >> (K - valid)) as __mmask32;
-        let v = _mm512_mask_add_epi16(
-            ones,
-            inside,
-            _mm512_loadu_si512(f.as_ptr() as *const _),
-            _mm512_loadu_si512(b.as_ptr() as *const _),
-        );
-        _mm512_storeu_si512(s.as_mut_ptr() as *mut _, v);
-        // Keys `(sum << 5) | k`, as in `wta_pixel_avx2`.
         let lane = _mm512_loadu_si512(LANES.as_ptr() as *const _);
-        let kmin = hmin_u16x32(_mm512_or_si512(_mm512_slli_epi16::<5>(v), lane));
-        let (best, bk) = (kmin >> 5, (kmin & 31) as usize);
-        // The best and both its neighbours masked out (bits bk − 1 ..= bk + 1).
-        let near = ((7u64 << bk) >> 1) as u32 as __mmask32;
-        let second = hmin_u16x32(_mm512_mask_mov_epi16(v, near, ones));
-        (best, bk, second, v)
+        let lane1 = _mm512_add_epi16(lane, _mm512_set1_epi16(1));
+        let lane32 = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        let mut x0 = 0;
+        while x0 < w {
+            let n = (w - x0).min(N);
+            let todo: __mmask16 = (u32::MAX >> (32 - n)) as __mmask16;
+            let mut keys = [ones; N];
+            let mut live: __mmask16 = 0;
+            let mut valid = [0u32; N];
+            for i in 0..n {
+                let x = x0 + i;
+                // The other pass's row comes from memory: fetch ahead (a prefetch past the
+                // row's end is harmless: it never faults).
+                let ahead = b.as_ptr().wrapping_add((x + PREFETCH) * K) as *const i8;
+                _mm_prefetch::<_MM_HINT_T0>(ahead);
+                let o = *off.get_unchecked(x) as usize;
+                let v_n = K.min((x + 1).saturating_sub(o));
+                valid[i] = v_n as u32;
+                if v_n == 0 {
+                    continue;
+                }
+                live |= 1 << i;
+                // Lanes at k >= valid look outside the image: all ones, no candidate.
+                let inside: __mmask32 = (u32::MAX >> (K - v_n)) as __mmask32;
+                let v = _mm512_mask_add_epi16(
+                    ones,
+                    inside,
+                    _mm512_loadu_si512(f.as_ptr().add(x * K) as *const _),
+                    _mm512_loadu_si512(b.as_ptr().add(x * K) as *const _),
+                );
+                _mm512_store_si512(sums.0[i].as_mut_ptr() as *mut _, v);
+                // Keys `(sum << 5) | k`, as in `wta_pixel_avx2`.
+                keys[i] = _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane);
+                win.place(x + 1 - o, &mut best_r, &mut d_r);
+                win.update(v, o);
+            }
+            let kmin = min16_of_32(&keys);
+            let best = _mm512_srli_epi32::<5>(kmin);
+            let bk = _mm512_and_si512(kmin, _mm512_set1_epi32(31));
+            // The best away from the best and its neighbours: lanes k with k + 1 − bk in
+            // 0 ..= 2 masked to all ones.
+            let mut bks = [0u32; N];
+            _mm512_storeu_si512(bks.as_mut_ptr() as *mut _, bk);
+            let away: [__m512i; N] = std::array::from_fn(|i| {
+                let v = _mm512_load_si512(sums.0[i].as_ptr() as *const _);
+                let near = _mm512_cmple_epu16_mask(
+                    _mm512_sub_epi16(lane1, _mm512_set1_epi16(bks[i] as i16)),
+                    _mm512_set1_epi16(2),
+                );
+                _mm512_mask_mov_epi16(v, near, ones)
+            });
+            let second = min16_of_32(&away);
+            // m = (second − best, saturating) / max(best, 1).
+            let diff = _mm512_sub_epi32(_mm512_max_epu32(second, best), best);
+            let m = _mm512_div_ps(
+                _mm512_cvtepi32_ps(diff),
+                _mm512_cvtepi32_ps(_mm512_max_epu32(best, _mm512_set1_epi32(1))),
+            );
+            _mm512_mask_storeu_ps(
+                mrow.as_mut_ptr().add(x0),
+                todo,
+                _mm512_maskz_mov_ps(live, m),
+            );
+            // A minimum on the band's edge is the edge of the search, not of the costs,
+            // unless the edge is the end of the disparity range.
+            let o = _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(
+                todo,
+                off.as_ptr().add(x0) as *const i16,
+            ));
+            let zero = _mm512_setzero_si512();
+            let k_last = _mm512_set1_epi32(K as i32 - 1);
+            let at_edge = (_mm512_cmpeq_epi32_mask(bk, zero) & _mm512_cmpgt_epi32_mask(o, zero))
+                | (_mm512_cmpeq_epi32_mask(bk, k_last)
+                    & _mm512_cmplt_epi32_mask(
+                        _mm512_add_epi32(o, _mm512_set1_epi32(K as i32)),
+                        _mm512_set1_epi32(d_count as i32),
+                    ));
+            let unique = _mm512_cmp_ps_mask::<_CMP_NLT_UQ>(m, _mm512_set1_ps(uniqueness));
+            let keep = live & unique & !at_edge;
+            // Sub-pixel: the equiangular fit through s[bk − 1], s[bk] = best, s[bk + 1],
+            // where bk > 0 and bk + 1 < valid.
+            let valid = _mm512_loadu_si512(valid.as_ptr() as *const _);
+            let fit = keep
+                & _mm512_cmpgt_epi32_mask(bk, zero)
+                & _mm512_cmplt_epi32_mask(_mm512_add_epi32(bk, _mm512_set1_epi32(1)), valid);
+            // Byte offsets of s[bk − 1] and s[bk + 1] in `sums`.
+            let row = _mm512_slli_epi32::<6>(lane32);
+            let at_lo = _mm512_add_epi32(
+                row,
+                _mm512_slli_epi32::<1>(_mm512_sub_epi32(bk, _mm512_set1_epi32(1))),
+            );
+            let at_hi = _mm512_add_epi32(
+                row,
+                _mm512_slli_epi32::<1>(_mm512_add_epi32(bk, _mm512_set1_epi32(1))),
+            );
+            let base = sums.0.as_ptr() as *const i32;
+            let low16 = _mm512_set1_epi32(0xFFFF);
+            let a = _mm512_and_si512(
+                _mm512_mask_i32gather_epi32::<1>(zero, fit, at_lo, base),
+                low16,
+            );
+            let c = _mm512_and_si512(
+                _mm512_mask_i32gather_epi32::<1>(zero, fit, at_hi, base),
+                low16,
+            );
+            let (a, c0, c) = (
+                _mm512_cvtepi32_ps(a),
+                _mm512_cvtepi32_ps(best),
+                _mm512_cvtepi32_ps(c),
+            );
+            let den = _mm512_mul_ps(_mm512_set1_ps(2.0), _mm512_sub_ps(_mm512_max_ps(a, c), c0));
+            let fit = fit & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(den, _mm512_setzero_ps());
+            let q = _mm512_min_ps(
+                _mm512_max_ps(
+                    _mm512_div_ps(_mm512_sub_ps(a, c), den),
+                    _mm512_set1_ps(-0.5),
+                ),
+                _mm512_set1_ps(0.5),
+            );
+            let d0 = _mm512_cvtepi32_ps(_mm512_add_epi32(o, bk));
+            let dsub = _mm512_mask_add_ps(d0, fit, d0, q);
+            _mm512_mask_storeu_ps(
+                lrow.as_mut_ptr().add(x0),
+                todo,
+                _mm512_mask_mov_ps(_mm512_set1_ps(NONE), keep, dsub),
+            );
+            x0 += n;
+        }
+        win.flush(&mut best_r, &mut d_r);
+    }
+    for (r, &d) in rrow.iter_mut().zip(&d_r[K..]) {
+        *r = if d == u16::MAX { NONE } else { d as f32 };
     }
 }
 
@@ -1588,6 +1762,12 @@ fn wta_row_with(
     rrow: &mut [f32],
     mrow: &mut [f32],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if kernel == WtaKernel::Avx512 {
+        // SAFETY: only with AVX-512 F/BW/VL, which the CPU reports.
+        unsafe { wta_row_avx512(f, b, off, d_count, uniqueness, lrow, rrow, mrow) };
+        return;
+    }
     let w = lrow.len();
     // The right view's best sums and disparities, column c at c + K: a band cut by the
     // image's left edge reaches "columns" down to 1 − K, whose sums are u16::MAX (see
@@ -1597,8 +1777,6 @@ fn wta_row_with(
     let mut s = [0u16; K];
     #[cfg(target_arch = "x86_64")]
     let mut win = RightWindow::new();
-    #[cfg(target_arch = "x86_64")]
-    let mut win512 = RightWindow512::new();
     for x in 0..w {
         let (fo, bo) = (&f[x * K..(x + 1) * K], &b[x * K..(x + 1) * K]);
         // The other pass's row comes from memory (it was written long before): fetch ahead.
@@ -1622,14 +1800,8 @@ fn wta_row_with(
         // The window's first slot, column x − o − (K − 1), sits at x + 1 − o.
         let at = x + 1 - o;
         let (best, bk, second) = match kernel {
-            // SAFETY (all three calls): only with AVX-512 F/BW/VL, which the CPU reports.
             #[cfg(target_arch = "x86_64")]
-            WtaKernel::Avx512 => unsafe {
-                let (best, bk, second, v) = wta_pixel_avx512(fo, bo, valid, &mut s);
-                win512.place(at, &mut best_r, &mut d_r);
-                win512.update(v, o);
-                (best, bk, second)
-            },
+            WtaKernel::Avx512 => unreachable!("rows of whole blocks (above)"),
             // SAFETY (all three calls): only with AVX2, which the CPU reports.
             #[cfg(target_arch = "x86_64")]
             WtaKernel::Avx2 => unsafe {
@@ -1665,9 +1837,8 @@ fn wta_row_with(
     // SAFETY (both): only with the instructions the CPU reports.
     #[cfg(target_arch = "x86_64")]
     match kernel {
-        WtaKernel::Avx512 => unsafe { win512.flush(&mut best_r, &mut d_r) },
         WtaKernel::Avx2 => unsafe { win.flush(&mut best_r, &mut d_r) },
-        WtaKernel::Portable => {}
+        WtaKernel::Avx512 | WtaKernel::Portable => {}
     }
     for (r, &d) in rrow.iter_mut().zip(&d_r[K..]) {
         *r = if d == u16::MAX { NONE } else { d as f32 };
@@ -1891,10 +2062,8 @@ mod tests {
                 let rb = unsafe {
                     match k {
                         WtaKernel::Avx2 => wta_pixel_avx2(&f, &g, valid, &mut sb),
-                        WtaKernel::Avx512 => {
-                            let (b, k, s, _) = wta_pixel_avx512(&f, &g, valid, &mut sb);
-                            (b, k, s)
-                        }
+                        // (Whole rows only: `simd_wta_rows_equal_the_portable_ones`.)
+                        WtaKernel::Avx512 => continue,
                         WtaKernel::Portable => unreachable!(),
                     }
                 };
@@ -2058,10 +2227,17 @@ mod tests {
     #[test]
     fn simd_wta_rows_equal_the_portable_ones() {
         // Rows with band starts that stay, step by one or two, and jump both ways, so the
-        // right view's register window slides, reloads and meets the left edge.
-        let w = 300;
+        // right view's register window slides, reloads and meets the left edge; widths
+        // under, at and between whole AVX-512 blocks of 16; with and without a uniqueness
+        // test.
         let mut seed = 21u64;
-        for _ in 0..20 {
+        for (i, w) in [300, 300, 7, 16, 33, 300]
+            .into_iter()
+            .cycle()
+            .take(24)
+            .enumerate()
+        {
+            let uniqueness = if i % 2 == 0 { 0.05 } else { 0.0 };
             let f: Vec<u16> = (0..w * K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
             let b: Vec<u16> = (0..w * K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
             let mut o = 10i32;
@@ -2074,20 +2250,21 @@ mod tests {
             let mut outs = Vec::new();
             for kernel in WtaKernel::available() {
                 let (mut l, mut r, mut m) = (vec![0.0; w], vec![0.0; w], vec![0.0; w]);
-                wta_row_with(kernel, &f, &b, &off, 92, 0.05, &mut l, &mut r, &mut m);
+                wta_row_with(kernel, &f, &b, &off, 92, uniqueness, &mut l, &mut r, &mut m);
                 outs.push([l, r, m].map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()));
             }
             for o in &outs[1..] {
                 assert_eq!(&outs[0], o);
             }
-            // Not vacuous: the right view has estimates.
-            assert!(
-                outs[0][1]
-                    .iter()
-                    .filter(|&&v| !f32::from_bits(v).is_nan())
-                    .count()
-                    > w / 2
-            );
+            // Not vacuous: the right view has estimates, and the left view sub-pixel ones
+            // beside rejected pixels.
+            let est = |v: &[u32]| v.iter().filter(|&&v| !f32::from_bits(v).is_nan()).count();
+            if w == 300 {
+                assert!(est(&outs[0][1]) > w / 2);
+                let l = &outs[0][0];
+                assert!(est(l) > 0 && est(l) < w);
+                assert!(l.iter().any(|&v| f32::from_bits(v).fract() != 0.0));
+            }
         }
     }
 
