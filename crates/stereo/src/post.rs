@@ -1195,6 +1195,41 @@ fn pair_weights(a: &[u8], b: &[u8], sigma: f32, out: &mut [u32]) {
     }
 }
 
+/// The 25-comparator sorting network for 9 inputs (Floyd; optimal size), written out:
+/// `sort9!(cx; k0, …, k8)` calls `cx(ki, kj)` for each comparator in order, with `ki`, `kj`
+/// separate `&mut` borrows (so the compiler sees no aliasing and vectorises each step). The
+/// one list for every kernel and for the test that checks it sorts.
+macro_rules! sort9 {
+    ($cx:ident; $k0:ident, $k1:ident, $k2:ident, $k3:ident, $k4:ident, $k5:ident, $k6:ident,
+     $k7:ident, $k8:ident) => {{
+        $cx($k0, $k1);
+        $cx($k3, $k4);
+        $cx($k6, $k7);
+        $cx($k1, $k2);
+        $cx($k4, $k5);
+        $cx($k7, $k8);
+        $cx($k0, $k1);
+        $cx($k3, $k4);
+        $cx($k6, $k7);
+        $cx($k0, $k3);
+        $cx($k3, $k6);
+        $cx($k0, $k3);
+        $cx($k1, $k4);
+        $cx($k4, $k7);
+        $cx($k1, $k4);
+        $cx($k2, $k5);
+        $cx($k5, $k8);
+        $cx($k2, $k5);
+        $cx($k1, $k3);
+        $cx($k5, $k7);
+        $cx($k2, $k6);
+        $cx($k4, $k6);
+        $cx($k2, $k4);
+        $cx($k2, $k3);
+        $cx($k5, $k6);
+    }};
+}
+
 /// One row of the 9-tap weighted median: `dt[k][x]` is tap k's disparity key (high half) for
 /// pixel x and `wt[k][x]` its weight; writes the median's key. Sixteen pixels at a time with
 /// AVX-512 (written out: the compiler's own 16-lane version of the loop below came out
@@ -1230,41 +1265,15 @@ unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
             let wv = _mm512_loadu_si512(wt[i].as_ptr().add(x0) as *const _);
             _mm512_or_si512(_mm512_and_si512(d, high), wv)
         });
-        macro_rules! net {
-            ($(($a:literal, $b:literal)),*) => { $(
-                let (p, q) = (k[$a], k[$b]);
-                k[$a] = _mm512_min_epu32(p, q);
-                k[$b] = _mm512_max_epu32(p, q);
-            )* };
+        let cx = |a: &mut __m512i, b: &mut __m512i| {
+            let (p, q) = (*a, *b);
+            *a = _mm512_min_epu32(p, q);
+            *b = _mm512_max_epu32(p, q);
+        };
+        {
+            let [k0, k1, k2, k3, k4, k5, k6, k7, k8] = &mut k;
+            sort9!(cx; k0, k1, k2, k3, k4, k5, k6, k7, k8);
         }
-        // SORT9, pair by pair (as in `weighted_median9_keys`).
-        net!(
-            (0, 1),
-            (3, 4),
-            (6, 7),
-            (1, 2),
-            (4, 5),
-            (7, 8),
-            (0, 1),
-            (3, 4),
-            (6, 7),
-            (0, 3),
-            (3, 6),
-            (0, 3),
-            (1, 4),
-            (4, 7),
-            (1, 4),
-            (2, 5),
-            (5, 8),
-            (2, 5),
-            (1, 3),
-            (5, 7),
-            (2, 6),
-            (4, 6),
-            (2, 4),
-            (2, 3),
-            (5, 6)
-        );
         let total = k.iter().fold(_mm512_setzero_si512(), |t, &v| {
             _mm512_add_epi32(t, _mm512_and_si512(v, low))
         });
@@ -1309,37 +1318,6 @@ fn wm_row_auto(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
     }
 }
 
-/// The 25-comparator sorting network for 9 inputs (Floyd; optimal size), as used by
-/// [`weighted_median9_keys`] (written out there pair by pair).
-#[cfg(test)]
-const SORT9: [(usize, usize); 25] = [
-    (0, 1),
-    (3, 4),
-    (6, 7),
-    (1, 2),
-    (4, 5),
-    (7, 8),
-    (0, 1),
-    (3, 4),
-    (6, 7),
-    (0, 3),
-    (3, 6),
-    (0, 3),
-    (1, 4),
-    (4, 7),
-    (1, 4),
-    (2, 5),
-    (5, 8),
-    (2, 5),
-    (1, 3),
-    (5, 7),
-    (2, 6),
-    (4, 6),
-    (2, 4),
-    (2, 3),
-    (5, 6),
-];
-
 /// Weighted median of 9 keys per lane (disparity high, weight low): sort, then the first key
 /// whose cumulative weight reaches half the total.
 #[inline(always)]
@@ -1355,37 +1333,7 @@ fn weighted_median9_keys<const L: usize>(mut k: [[u32; L]; 9]) -> [u32; L] {
     }
     {
         let [k0, k1, k2, k3, k4, k5, k6, k7, k8] = &mut k;
-        macro_rules! net {
-            ($(($a:ident, $b:ident)),*) => { $( cx($a, $b); )* };
-        }
-        // SORT9, pair by pair.
-        net!(
-            (k0, k1),
-            (k3, k4),
-            (k6, k7),
-            (k1, k2),
-            (k4, k5),
-            (k7, k8),
-            (k0, k1),
-            (k3, k4),
-            (k6, k7),
-            (k0, k3),
-            (k3, k6),
-            (k0, k3),
-            (k1, k4),
-            (k4, k7),
-            (k1, k4),
-            (k2, k5),
-            (k5, k8),
-            (k2, k5),
-            (k1, k3),
-            (k5, k7),
-            (k2, k6),
-            (k4, k6),
-            (k2, k4),
-            (k2, k3),
-            (k5, k6)
-        );
+        sort9!(cx; k0, k1, k2, k3, k4, k5, k6, k7, k8);
     }
     let mut total = [0u32; L];
     for row in &k {
@@ -1830,10 +1778,14 @@ mod tests {
         // every input.
         for bits in 0u32..512 {
             let mut v: [u8; 9] = std::array::from_fn(|i| ((bits >> i) & 1) as u8);
-            for (i, j) in SORT9 {
-                if v[i] > v[j] {
-                    v.swap(i, j);
+            let cx = |a: &mut u8, b: &mut u8| {
+                if *a > *b {
+                    std::mem::swap(a, b);
                 }
+            };
+            {
+                let [k0, k1, k2, k3, k4, k5, k6, k7, k8] = &mut v;
+                sort9!(cx; k0, k1, k2, k3, k4, k5, k6, k7, k8);
             }
             assert!(v.windows(2).all(|p| p[0] <= p[1]), "{bits:09b}");
         }
