@@ -73,7 +73,8 @@ pub fn offsets(coarse: &[f32], small: &GrayImage, full: &GrayImage, d_count: usi
     out
 }
 
-/// [`offsets`] into a reused buffer.
+/// [`offsets`] into a reused buffer. `small` is the half-size image of `full` (as
+/// [`downsample2`] makes it) and `coarse` a dense map of it.
 pub fn offsets_into(
     coarse: &[f32],
     small: &GrayImage,
@@ -81,41 +82,73 @@ pub fn offsets_into(
     d_count: usize,
     out: &mut Vec<u16>,
 ) {
+    // Working memory kept per thread (fresh memory would be page-faulted in every call).
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>, Vec<i16>)> =
+            const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+    }
     let (cw, ch) = (small.width() as usize, small.height() as usize);
     let (w, h) = (full.width() as usize, full.height() as usize);
+    assert!(
+        cw == w / 2 && ch == h / 2 && cw > 0 && ch > 0,
+        "a half-size image"
+    );
+    assert_eq!(coarse.len(), cw * ch, "a map of the half-size image");
     let (si, fi) = (small.as_raw(), full.as_raw());
     let top = d_count.saturating_sub(K) as i32;
     let slack = (K - 6) as f32 / 2.0;
-    // Per coarse pixel: the band start when its neighbourhood is smooth, else -1 (i16: small
-    // enough to come from the heap rather than fresh pages).
-    let smooth: Vec<i16> = (0..cw * ch)
-        .into_par_iter()
-        .map(|p| {
-            let (cx, cy) = (p % cw, p / cw);
-            let (mut lo, mut hi) = (f32::MAX, f32::MIN);
-            for yy in cy.saturating_sub(1)..=(cy + 1).min(ch - 1) {
-                for v in &coarse[yy * cw + cx.saturating_sub(1)..=yy * cw + (cx + 1).min(cw - 1)] {
-                    lo = lo.min(*v);
-                    hi = hi.max(*v);
+    crate::with_scratch(&SCRATCH, |(rlo, rhi, smooth)| {
+        for v in [&mut *rlo, &mut *rhi] {
+            v.resize(cw * ch, 0.0);
+        }
+        smooth.resize(cw * ch, 0);
+        // Per coarse pixel: the band start when its 3x3 neighbourhood (clamped at the
+        // edges) is smooth, else −1. Separable: the minima and maxima along rows, then down
+        // the columns (the same extremes as over the 3x3 window: the map is dense).
+        rlo.par_chunks_mut(cw)
+            .zip(rhi.par_chunks_mut(cw))
+            .zip(coarse.par_chunks(cw))
+            .for_each(|((lo, hi), c)| extremes3(c, lo, hi));
+        let (rlo, rhi): (&[f32], &[f32]) = (rlo, rhi);
+        smooth
+            .par_chunks_mut(cw)
+            .enumerate()
+            .for_each(|(cy, srow)| {
+                let rows = [cy.saturating_sub(1), cy, (cy + 1).min(ch - 1)];
+                let [l0, l1, l2] = rows.map(|r| &rlo[r * cw..(r + 1) * cw]);
+                let [h0, h1, h2] = rows.map(|r| &rhi[r * cw..(r + 1) * cw]);
+                for x in 0..cw {
+                    let lo = l0[x].min(l1[x]).min(l2[x]);
+                    let hi = h0[x].max(h1[x]).max(h2[x]);
+                    srow[x] = if hi - lo <= slack {
+                        band_start(lo + hi, top) as i16
+                    } else {
+                        -1
+                    };
                 }
+            });
+        let smooth: &[i16] = smooth;
+        out.resize(w * h, 0);
+        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let cy = (y / 2).min(ch - 1);
+            let srow = &smooth[cy * cw..(cy + 1) * cw];
+            // Every pixel takes its coarse pixel's start (an odd last column the last coarse
+            // column's) ...
+            for (pair, &s) in row.chunks_exact_mut(2).zip(srow) {
+                pair.fill(s as u16);
             }
-            if hi - lo <= slack {
-                band_start(lo + hi, top) as i16
-            } else {
-                -1
-            }
-        })
-        .collect();
-    out.resize(w * h, 0);
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let cy = (y / 2).min(ch - 1);
-        let (y0, y1) = (cy.saturating_sub(1), (cy + 1).min(ch - 1));
-        for (x, o) in row.iter_mut().enumerate() {
-            let cx = (x / 2).min(cw - 1);
-            let start = match smooth[cy * cw + cx] {
-                s if s >= 0 => s as i32,
-                _ => {
-                    let (x0, x1) = (cx.saturating_sub(1), (cx + 1).min(cw - 1));
+            row[w - 1] = srow[cw - 1] as u16;
+            // ... and the pixels of a rough coarse pixel the start of the coarse neighbour
+            // closest in intensity.
+            let (y0, y1) = (cy.saturating_sub(1), (cy + 1).min(ch - 1));
+            for (cx, _) in srow.iter().enumerate().filter(|&(_, &s)| s < 0) {
+                let (x0, x1) = (cx.saturating_sub(1), (cx + 1).min(cw - 1));
+                let xs = if cx + 1 == cw {
+                    2 * cx..w
+                } else {
+                    2 * cx..2 * cx + 2
+                };
+                for x in xs {
                     let g = fi[y * w + x];
                     // Closest intensity, then the nearest position (the centre comes first).
                     let mut best = (g.abs_diff(si[cy * cw + cx]), coarse[cy * cw + cx]);
@@ -127,12 +160,31 @@ pub fn offsets_into(
                             }
                         }
                     }
-                    band_start(2.0 * best.1, top)
+                    row[x] = band_start(2.0 * best.1, top) as u16;
                 }
-            };
-            *o = start as u16;
-        }
+            }
+        });
     });
+}
+
+/// `lo[x]` and `hi[x]`: the minimum and the maximum of `c[x − 1 ..= x + 1]` (clamped to the
+/// row).
+fn extremes3(c: &[f32], lo: &mut [f32], hi: &mut [f32]) {
+    let n = c.len();
+    if n == 1 {
+        (lo[0], hi[0]) = (c[0], c[0]);
+        return;
+    }
+    (lo[0], hi[0]) = (c[0].min(c[1]), c[0].max(c[1]));
+    (lo[n - 1], hi[n - 1]) = (c[n - 2].min(c[n - 1]), c[n - 2].max(c[n - 1]));
+    for ((l, h), t) in lo[1..n - 1]
+        .iter_mut()
+        .zip(&mut hi[1..n - 1])
+        .zip(c.windows(3))
+    {
+        *l = t[0].min(t[1]).min(t[2]);
+        *h = t[0].max(t[1]).max(t[2]);
+    }
 }
 
 /// The band start for a band centred on `centre` (full-resolution disparity), in 0 ..= top.
@@ -2319,6 +2371,98 @@ mod tests {
             let even = image::imageops::crop_imm(&img, 0, 0, w / 2 * 2, h / 2 * 2);
             let want = image::imageops::thumbnail(&*even, w / 2, h / 2);
             assert_eq!(downsample2(&img), want, "{w}x{h}");
+        }
+    }
+
+    /// The band starts as first written (per coarse pixel its 3x3 window, then per pixel): the
+    /// reference for `offsets_into`.
+    fn offsets_reference(
+        coarse: &[f32],
+        small: &GrayImage,
+        full: &GrayImage,
+        d_count: usize,
+        out: &mut Vec<u16>,
+    ) {
+        let (cw, ch) = (small.width() as usize, small.height() as usize);
+        let (w, h) = (full.width() as usize, full.height() as usize);
+        let (si, fi) = (small.as_raw(), full.as_raw());
+        let top = d_count.saturating_sub(K) as i32;
+        let slack = (K - 6) as f32 / 2.0;
+        // Per coarse pixel: the band start when its neighbourhood is smooth, else -1 (i16: small
+        // enough to come from the heap rather than fresh pages).
+        let smooth: Vec<i16> = (0..cw * ch)
+            .into_par_iter()
+            .map(|p| {
+                let (cx, cy) = (p % cw, p / cw);
+                let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+                for yy in cy.saturating_sub(1)..=(cy + 1).min(ch - 1) {
+                    for v in
+                        &coarse[yy * cw + cx.saturating_sub(1)..=yy * cw + (cx + 1).min(cw - 1)]
+                    {
+                        lo = lo.min(*v);
+                        hi = hi.max(*v);
+                    }
+                }
+                if hi - lo <= slack {
+                    band_start(lo + hi, top) as i16
+                } else {
+                    -1
+                }
+            })
+            .collect();
+        out.resize(w * h, 0);
+        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let cy = (y / 2).min(ch - 1);
+            let (y0, y1) = (cy.saturating_sub(1), (cy + 1).min(ch - 1));
+            for (x, o) in row.iter_mut().enumerate() {
+                let cx = (x / 2).min(cw - 1);
+                let start = match smooth[cy * cw + cx] {
+                    s if s >= 0 => s as i32,
+                    _ => {
+                        let (x0, x1) = (cx.saturating_sub(1), (cx + 1).min(cw - 1));
+                        let g = fi[y * w + x];
+                        // Closest intensity, then the nearest position (the centre comes first).
+                        let mut best = (g.abs_diff(si[cy * cw + cx]), coarse[cy * cw + cx]);
+                        for yy in y0..=y1 {
+                            for xx in x0..=x1 {
+                                let dg = g.abs_diff(si[yy * cw + xx]);
+                                if dg < best.0 {
+                                    best = (dg, coarse[yy * cw + xx]);
+                                }
+                            }
+                        }
+                        band_start(2.0 * best.1, top)
+                    }
+                };
+                *o = start as u16;
+            }
+        });
+    }
+
+    #[test]
+    fn offsets_equal_their_first_definition() {
+        // Random images and coarse maps with smooth patches and edges, even and odd sizes.
+        let mut seed = 31u64;
+        for (w, h) in [(8, 8), (9, 7), (33, 20), (64, 5), (3, 3)] {
+            let full = GrayImage::from_fn(w, h, |_, _| image::Luma([(lcg(&mut seed) % 256) as u8]));
+            let small = downsample2(&full);
+            let n = (small.width() * small.height()) as usize;
+            let coarse: Vec<f32> = (0..n)
+                .map(|p| {
+                    let r = lcg(&mut seed) % 100;
+                    if (p / 3) % 2 == 0 {
+                        12.0 + (r % 3) as f32 * 0.5
+                    } else {
+                        r as f32 * 0.37
+                    }
+                })
+                .collect();
+            for d in [64, 96] {
+                let (mut a, mut b) = (Vec::new(), Vec::new());
+                offsets_into(&coarse, &small, &full, d, &mut a);
+                offsets_reference(&coarse, &small, &full, d, &mut b);
+                assert_eq!(a, b, "{w}x{h}, {d} disparities");
+            }
         }
     }
 
