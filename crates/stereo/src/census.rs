@@ -63,10 +63,133 @@ pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u
         // Every value is written by `census_row` (a kept buffer of this size is not zeroed).
         out.resize(w * h, 0);
         let pad: &[u8] = pad;
-        out.par_chunks_mut(w)
-            .enumerate()
-            .for_each(|(y, row)| census_row(pad, pw, y, rx, ry, row));
+        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            #[cfg(target_arch = "x86_64")]
+            if row.len() >= 64 && has_avx512bw() {
+                // SAFETY: only with AVX-512 F/BW, which the CPU reports.
+                unsafe { census_row_avx512(pad, pw, y, rx, ry, row) };
+                return;
+            }
+            census_row(pad, pw, y, rx, ry, row)
+        });
     });
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512bw() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+}
+
+/// The neighbour offsets of row `y`'s census windows in `pad` (row width `pw`), in bit order:
+/// every pixel of the window but the centre.
+fn window_offsets(pw: usize, y: usize, rx: usize, ry: usize) -> Vec<usize> {
+    let mut offsets = Vec::with_capacity(64);
+    for dy in 0..2 * ry + 1 {
+        for dx in 0..2 * rx + 1 {
+            if !(dy == ry && dx == rx) {
+                offsets.push((y + dy) * pw + dx);
+            }
+        }
+    }
+    offsets
+}
+
+/// [`census_row`] with AVX-512, 64 pixels at a time, for rows of at least 64: each of the
+/// (up to) eight bytes of a descriptor is built in a register, its comparisons going straight
+/// into mask registers, and the eight byte planes are transposed into the 64 descriptors in
+/// registers (unpacks, then 128-bit lane shuffles). The last block overlaps the one before
+/// (a descriptor depends only on its window).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn census_row_avx512(
+    pad: &[u8],
+    pw: usize,
+    y: usize,
+    rx: usize,
+    ry: usize,
+    row: &mut [u64],
+) {
+    use std::arch::x86_64::*;
+    const N: usize = 64;
+    let w = row.len();
+    let offsets = window_offsets(pw, y, rx, ry);
+    let centre = (y + ry) * pw + rx;
+    assert!(w >= N && offsets.len() <= 64);
+    assert!(offsets.iter().chain([&centre]).all(|&o| o + w <= pad.len()));
+    let mut x = 0;
+    loop {
+        let x0 = x.min(w - N);
+        // SAFETY (whole block): 64-byte loads at o + x0 with x0 + 64 <= w and o + w <=
+        // pad.len() (asserted), and 64-bit stores at x0 .. x0 + 64 <= w of `row`; AVX-512
+        // F/BW is enabled here and checked by the caller.
+        unsafe {
+            let load = |o: usize| _mm512_loadu_si512(pad.as_ptr().add(o + x0) as *const _);
+            let c = load(centre);
+            // Byte j of every descriptor: comparisons 8j .. 8j + 8.
+            let a: [__m512i; 8] = std::array::from_fn(|j| {
+                let mut v = _mm512_setzero_si512();
+                for (bit, &o) in offsets.iter().enumerate().skip(8 * j).take(8) {
+                    let darker = _mm512_cmplt_epu8_mask(load(o), c);
+                    v = _mm512_mask_add_epi8(v, darker, v, _mm512_set1_epi8(1 << (bit % 8)));
+                }
+                v
+            });
+            // Transpose: per 128-bit lane (16 pixels), bytes → pairs → quads → descriptors.
+            let t: [__m512i; 8] = std::array::from_fn(|i| {
+                let (p, q) = (a[i & !1], a[i | 1]);
+                if i % 2 == 0 {
+                    _mm512_unpacklo_epi8(p, q)
+                } else {
+                    _mm512_unpackhi_epi8(p, q)
+                }
+            });
+            // u[4g + k]: pixels 4k .. 4k + 4 of each lane, bytes 4g .. 4g + 4.
+            let u: [__m512i; 8] = std::array::from_fn(|i| {
+                let (g, k) = (i / 4, i % 4);
+                let (p, q) = (t[4 * g + k / 2], t[4 * g + 2 + k / 2]);
+                if k % 2 == 0 {
+                    _mm512_unpacklo_epi16(p, q)
+                } else {
+                    _mm512_unpackhi_epi16(p, q)
+                }
+            });
+            // v[k]: pixels 2k, 2k + 1 of each lane, all eight bytes.
+            let v: [__m512i; 8] = std::array::from_fn(|k| {
+                let (p, q) = (u[k / 2], u[4 + k / 2]);
+                if k % 2 == 0 {
+                    _mm512_unpacklo_epi32(p, q)
+                } else {
+                    _mm512_unpackhi_epi32(p, q)
+                }
+            });
+            // Pixels 16L + 8h .. + 8 are lane L of v[4h .. 4h + 4].
+            for h in 0..2 {
+                let [v0, v1, v2, v3] = [v[4 * h], v[4 * h + 1], v[4 * h + 2], v[4 * h + 3]];
+                let (lo01, hi01) = (
+                    _mm512_shuffle_i64x2::<0x44>(v0, v1),
+                    _mm512_shuffle_i64x2::<0xEE>(v0, v1),
+                );
+                let (lo23, hi23) = (
+                    _mm512_shuffle_i64x2::<0x44>(v2, v3),
+                    _mm512_shuffle_i64x2::<0xEE>(v2, v3),
+                );
+                let lanes = [
+                    _mm512_shuffle_i64x2::<0x88>(lo01, lo23),
+                    _mm512_shuffle_i64x2::<0xDD>(lo01, lo23),
+                    _mm512_shuffle_i64x2::<0x88>(hi01, hi23),
+                    _mm512_shuffle_i64x2::<0xDD>(hi01, hi23),
+                ];
+                for (l, d) in lanes.into_iter().enumerate() {
+                    _mm512_storeu_si512(row.as_mut_ptr().add(x0 + 16 * l + 8 * h) as *mut _, d);
+                }
+            }
+        }
+        if x0 + N == w {
+            break;
+        }
+        x += N;
+    }
 }
 
 /// One row of census descriptors, built a byte (8 comparisons) at a time over the whole row —
@@ -80,15 +203,7 @@ pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u
 fn census_row(pad: &[u8], pw: usize, y: usize, rx: usize, ry: usize, row: &mut [u64]) {
     let w = row.len();
     let centre = &pad[(y + ry) * pw + rx..][..w];
-    // The neighbour offsets in bit order (all but the centre).
-    let mut offsets = Vec::with_capacity(64);
-    for dy in 0..2 * ry + 1 {
-        for dx in 0..2 * rx + 1 {
-            if !(dy == ry && dx == rx) {
-                offsets.push((y + dy) * pw + dx);
-            }
-        }
-    }
+    let offsets = window_offsets(pw, y, rx, ry);
     // The first comparison of a byte and the first byte of a descriptor are written, the
     // rest or-ed in: no buffer needs clearing first.
     if offsets.is_empty() {
@@ -202,6 +317,53 @@ mod tests {
         // The same pattern darker everywhere (gain change) keeps the descriptor.
         let dark = GrayImage::from_fn(9, 7, |x, y| image::Luma([img.get_pixel(x, y).0[0] / 2]));
         assert_eq!(census(&dark)[3 * 9 + 4], 1);
+    }
+
+    #[test]
+    fn census_is_its_definition() {
+        // Random images against the descriptor written out per pixel (neighbours in row
+        // order, the centre skipped, edge pixels repeated outside the image), at widths under
+        // and over the AVX-512 block of 64 and between blocks, with the default window and
+        // two others.
+        let mut rng = 11u32;
+        for (w, h) in [(150, 9), (64, 8), (70, 7), (9, 12)] {
+            let img = GrayImage::from_fn(w, h, |_, _| {
+                rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                // Few levels, so that ties (not darker) are common.
+                image::Luma([((rng >> 16) % 7 * 40) as u8])
+            });
+            for (ww, wh) in [(9, 7), (5, 5), (7, 9)] {
+                let mut got = Vec::new();
+                census_window_into(&img, ww, wh, &mut got);
+                let at = |x: i32, y: i32| {
+                    img.get_pixel(
+                        x.clamp(0, w as i32 - 1) as u32,
+                        y.clamp(0, h as i32 - 1) as u32,
+                    )
+                    .0[0]
+                };
+                for y in 0..h as i32 {
+                    for x in 0..w as i32 {
+                        let (rx, ry) = (ww as i32 / 2, wh as i32 / 2);
+                        let mut want = 0u64;
+                        let mut bit = 0;
+                        for dy in -ry..=ry {
+                            for dx in -rx..=rx {
+                                if (dx, dy) != (0, 0) {
+                                    want |= ((at(x + dx, y + dy) < at(x, y)) as u64) << bit;
+                                    bit += 1;
+                                }
+                            }
+                        }
+                        assert_eq!(
+                            got[(y * w as i32 + x) as usize],
+                            want,
+                            "{w}x{h} {ww}x{wh} ({x}, {y})"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
