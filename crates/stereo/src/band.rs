@@ -98,34 +98,19 @@ pub fn offsets_into(
     let top = d_count.saturating_sub(K) as i32;
     let slack = (K - 6) as f32 / 2.0;
     crate::with_scratch(&SCRATCH, |(rlo, rhi, smooth)| {
-        for v in [&mut *rlo, &mut *rhi] {
-            v.resize(cw * ch, 0.0);
-        }
         smooth.resize(cw * ch, 0);
-        // Per coarse pixel: the band start when its 3x3 neighbourhood (clamped at the
-        // edges) is smooth, else −1. Separable: the minima and maxima along rows, then down
-        // the columns (the same extremes as over the 3x3 window: the map is dense).
-        rlo.par_chunks_mut(cw)
-            .zip(rhi.par_chunks_mut(cw))
-            .zip(coarse.par_chunks(cw))
-            .for_each(|((lo, hi), c)| extremes3(c, lo, hi));
+        // Per coarse pixel: the band start when its 3x3 neighbourhood is smooth, else −1.
+        extremes3x3(coarse, cw, rlo, rhi);
         let (rlo, rhi): (&[f32], &[f32]) = (rlo, rhi);
         smooth
-            .par_chunks_mut(cw)
-            .enumerate()
-            .for_each(|(cy, srow)| {
-                let rows = [cy.saturating_sub(1), cy, (cy + 1).min(ch - 1)];
-                let [l0, l1, l2] = rows.map(|r| &rlo[r * cw..(r + 1) * cw]);
-                let [h0, h1, h2] = rows.map(|r| &rhi[r * cw..(r + 1) * cw]);
-                for x in 0..cw {
-                    let lo = l0[x].min(l1[x]).min(l2[x]);
-                    let hi = h0[x].max(h1[x]).max(h2[x]);
-                    srow[x] = if hi - lo <= slack {
-                        band_start(lo + hi, top) as i16
-                    } else {
-                        -1
-                    };
-                }
+            .par_iter_mut()
+            .zip(rlo.par_iter().zip(rhi))
+            .for_each(|(s, (&lo, &hi))| {
+                *s = if hi - lo <= slack {
+                    band_start(lo + hi, top) as i16
+                } else {
+                    -1
+                };
             });
         let smooth: &[i16] = smooth;
         out.resize(w * h, 0);
@@ -164,6 +149,39 @@ pub fn offsets_into(
                 }
             }
         });
+    });
+}
+
+/// Per pixel of a dense map `c` (rows of `cw`): the minimum and the maximum over its 3x3
+/// neighbourhood (clamped at the edges), into `lo` and `hi`. Separable: along the rows, then
+/// down the columns (the same extremes as over each window: no NaN).
+fn extremes3x3(c: &[f32], cw: usize, lo: &mut Vec<f32>, hi: &mut Vec<f32>) {
+    let ch = c.len() / cw;
+    thread_local! {
+        static ROWS: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+            const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    }
+    crate::with_scratch(&ROWS, |(rlo, rhi)| {
+        for v in [&mut *rlo, &mut *rhi, &mut *lo, &mut *hi] {
+            v.resize(cw * ch, 0.0);
+        }
+        rlo.par_chunks_mut(cw)
+            .zip(rhi.par_chunks_mut(cw))
+            .zip(c.par_chunks(cw))
+            .for_each(|((lo, hi), c)| extremes3(c, lo, hi));
+        let (rlo, rhi): (&[f32], &[f32]) = (rlo, rhi);
+        lo.par_chunks_mut(cw)
+            .zip(hi.par_chunks_mut(cw))
+            .enumerate()
+            .for_each(|(cy, (lrow, hrow))| {
+                let rows = [cy.saturating_sub(1), cy, (cy + 1).min(ch - 1)];
+                let [l0, l1, l2] = rows.map(|r| &rlo[r * cw..(r + 1) * cw]);
+                let [h0, h1, h2] = rows.map(|r| &rhi[r * cw..(r + 1) * cw]);
+                for x in 0..cw {
+                    lrow[x] = l0[x].min(l1[x]).min(l2[x]);
+                    hrow[x] = h0[x].max(h1[x]).max(h2[x]);
+                }
+            });
     });
 }
 
@@ -1911,7 +1929,42 @@ pub fn fill_from_coarse(
     cw: usize,
     smooth: f32,
 ) {
+    // Working memory kept per thread (fresh memory would be page-faulted in every call).
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>, Vec<bool>)> =
+            const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+    }
     let ch = coarse.len() / cw;
+    assert_eq!(
+        coarse_conf.len(),
+        coarse.len(),
+        "a confidence per coarse pixel"
+    );
+    crate::with_scratch(&SCRATCH, |(lo, hi, trusted)| {
+        // Per coarse pixel, once: matched, with a smooth 3x3 neighbourhood.
+        extremes3x3(coarse, cw, lo, hi);
+        trusted.clear();
+        trusted.par_extend(
+            coarse_conf
+                .par_iter()
+                .zip(lo.par_iter().zip(&*hi))
+                .map(|(&c, (&lo, &hi))| c > 0.0 && hi - lo <= smooth),
+        );
+        let trusted: &[bool] = trusted;
+        fill_from_trusted(disp, occluded, w, coarse, cw, ch, trusted);
+    });
+}
+
+/// [`fill_from_coarse`]'s holes, given which coarse pixels are trusted.
+fn fill_from_trusted(
+    disp: &mut [f32],
+    occluded: &[bool],
+    w: usize,
+    coarse: &[f32],
+    cw: usize,
+    ch: usize,
+    trusted: &[bool],
+) {
     disp.par_chunks_mut(w)
         .zip(occluded.par_chunks(w))
         .enumerate()
@@ -1921,24 +1974,9 @@ pub fn fill_from_coarse(
             let y0 = fy as usize;
             let (y1, ty) = ((y0 + 1).min(ch - 1), fy - y0 as f32);
             let cy = (y / 2).min(ch - 1);
+            let trow = &trusted[cy * cw..(cy + 1) * cw];
             for (x, d) in row.iter_mut().enumerate() {
-                if !d.is_nan() || occ[x] {
-                    continue;
-                }
-                let cx = (x / 2).min(cw - 1);
-                if coarse_conf[cy * cw + cx] <= 0.0 {
-                    continue;
-                }
-                let (mut lo, mut hi) = (f32::MAX, f32::MIN);
-                for yy in cy.saturating_sub(1)..=(cy + 1).min(ch - 1) {
-                    for v in
-                        &coarse[yy * cw + cx.saturating_sub(1)..=yy * cw + (cx + 1).min(cw - 1)]
-                    {
-                        lo = lo.min(*v);
-                        hi = hi.max(*v);
-                    }
-                }
-                if hi - lo > smooth {
+                if !d.is_nan() || occ[x] || !trow[(x / 2).min(cw - 1)] {
                     continue;
                 }
                 let fx = ((x as f32 - 0.5) / 2.0).clamp(0.0, (cw - 1) as f32);
