@@ -2133,14 +2133,12 @@ mod tests {
         }
         let mut seed = 5u64;
         for i in 0..2000 {
-            let f: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
+            let mut f: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
             let mut g: Vec<u16> = (0..K).map(|_| (lcg(&mut seed) % 900) as u16).collect();
             if i % 4 == 0 {
                 // Ties: the first index must win, and the second best may equal the best.
-                let t = lcg(&mut seed) as usize % K;
-                g[t] = g[(t + 7) % K]
-                    .wrapping_add(f[(t + 7) % K])
-                    .wrapping_sub(f[t]);
+                let (t, u) = (lcg(&mut seed) as usize % K, lcg(&mut seed) as usize % K);
+                (f[t], g[t]) = (f[u], g[u]);
             }
             // Every count of valid indices, the whole band included.
             let valid = i % K + 1;
