@@ -117,9 +117,12 @@ fn main() {
         let peer_before = run_peer(scene);
         // One matcher per setting, as a flight loop keeps one: a warm-up call, then timed
         // runs. The default beside the options (the refinement stage, so that it can earn its
-        // place; four paths at full size), run by turns so that all see the same load on this
-        // shared machine. Two groups of runs, the faster of their medians: the same statistic
-        // as the peer's (the faster of its medians before and after ours).
+        // place; four paths at full size). Each setting's runs follow one another, as the
+        // peer's do in its process: interleaved, each run found the caches filled by the other
+        // settings' working memory (three matchers' ~90 MB against a 32 MB L3), which the
+        // peer's runs never do. Two groups of runs, the faster of their medians: the same
+        // statistic as the peer's (the faster of its medians before and after ours), and the
+        // settings still see the same load within a few hundred milliseconds.
         let settings = [
             cfg,
             SgmConfig {
@@ -145,8 +148,8 @@ fn main() {
         let mut last: Vec<Option<StereoOutput>> = vec![None, None, None];
         for _ in 0..2 {
             let mut times: [Vec<f64>; 3] = Default::default();
-            for _ in 0..runs {
-                for (i, m) in matchers.iter_mut().enumerate() {
+            for (i, m) in matchers.iter_mut().enumerate() {
+                for _ in 0..runs {
                     let o = m.run(&scene.left, &scene.right).unwrap();
                     times[i].push(o.timings.total_ms);
                     last[i] = Some(o);
@@ -193,7 +196,7 @@ fn main() {
     let mut md = String::from(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are the faster of two medians of kept-matcher runs (deepfly's settings by turns), for both sides; the ratio is deepfly / OpenCV (default threads). \
+         Times are the faster of two medians of kept-matcher runs (each setting's runs back to back, as the peer's), for both sides; the ratio is deepfly / OpenCV (default threads). \
          +refine = the optional slanted-plane stage; 4 paths = `fine_paths = 4` (full-size level of the pyramid; \
          scenes under 64 disparities run one level and are unchanged).\n\n\
          | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | 1-thread ms | ratio |\n\
