@@ -214,7 +214,10 @@ fn band_start(centre: f32, top: i32) -> i32 {
 }
 
 /// Band costs of one row: `out[x * K + k] = popcount(left[x] ^ right[x − o(x) − k])`,
-/// `max_cost` where that falls outside the image.
+/// `max_cost` where that falls outside the image. `padded`: scratch, for the right row with
+/// K entries in front, so that a band cut by the image's left edge is read as a whole window
+/// too and its outside part replaced in vector lanes (a scalar loop there took 45 % of the
+/// row: up to 63 of 640 columns).
 // With AVX-512's vector popcount (VPOPCNTQ), eight costs an instruction.
 #[multiversion(targets(
     "x86_64+avx512f+avx512vl+avx512bw+avx512vpopcntdq+popcnt",
@@ -222,7 +225,17 @@ fn band_start(centre: f32, top: i32) -> i32 {
     "x86_64+sse4.2+popcnt",
     "aarch64+neon"
 ))]
-fn cost_row(left: &[u64], right: &[u64], off: &[u16], max_cost: u8, out: &mut [u8]) {
+fn cost_row(
+    left: &[u64],
+    right: &[u64],
+    off: &[u16],
+    max_cost: u8,
+    padded: &mut Vec<u64>,
+    out: &mut [u8],
+) {
+    padded.clear();
+    padded.resize(K, 0);
+    padded.extend_from_slice(right);
     for (x, (cell, &o)) in out.chunks_exact_mut(K).zip(off).enumerate() {
         let l = left[x];
         let o = o as usize;
@@ -231,14 +244,19 @@ fn cost_row(left: &[u64], right: &[u64], off: &[u16], max_cost: u8, out: &mut [u
             for k in 0..K {
                 cell[k] = (l ^ win[K - 1 - k]).count_ones() as u8;
             }
-        } else {
-            for (k, c) in cell.iter_mut().enumerate() {
-                *c = if o + k <= x {
-                    (l ^ right[x - o - k]).count_ones() as u8
-                } else {
-                    max_cost
-                };
+        } else if x + 1 > o {
+            // Band indices below `valid` keep x − o − k inside the image; the window's slot
+            // j is column x − o − (K − 1 − j), at j + x + 1 − o in `padded`.
+            let valid = x + 1 - o;
+            let win: &[u64; K] = padded[x + 1 - o..x + 1 - o + K]
+                .try_into()
+                .expect("K values");
+            for k in 0..K {
+                let c = (l ^ win[K - 1 - k]).count_ones() as u8;
+                cell[k] = if k < valid { c } else { max_cost };
             }
+        } else {
+            cell.fill(max_cost);
         }
     }
 }
@@ -256,7 +274,9 @@ pub fn cost_volume_into(
     out.par_chunks_mut(w * K)
         .zip(left.par_chunks(w).zip(right.par_chunks(w)))
         .zip(off.par_chunks(w))
-        .for_each(|((o, (l, r)), off)| cost_row(l, r, off, max_cost, o));
+        .for_each_init(Vec::new, |padded, ((o, (l, r)), off)| {
+            cost_row(l, r, off, max_cost, padded, o)
+        });
 }
 
 /// One path step in band coordinates: `prev` is the state of the previous pixel on the path,
