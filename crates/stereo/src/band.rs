@@ -1891,7 +1891,7 @@ fn wta_row_with(
         let at = x + 1 - o;
         let (best, bk, second) = match kernel {
             #[cfg(target_arch = "x86_64")]
-            WtaKernel::Avx512 => unreachable!("rows of whole blocks (above)"),
+            WtaKernel::Avx512 => unreachable!("wta_row_avx512 does the whole row (above)"),
             // SAFETY (all three calls): only with AVX2, which the CPU reports.
             #[cfg(target_arch = "x86_64")]
             WtaKernel::Avx2 => unsafe {
