@@ -175,18 +175,38 @@ fn extremes3x3(c: &[f32], cw: usize, lo: &mut Vec<f32>, hi: &mut Vec<f32>) {
             .enumerate()
             .for_each(|(cy, (lrow, hrow))| {
                 let rows = [cy.saturating_sub(1), cy, (cy + 1).min(ch - 1)];
-                let [l0, l1, l2] = rows.map(|r| &rlo[r * cw..(r + 1) * cw]);
-                let [h0, h1, h2] = rows.map(|r| &rhi[r * cw..(r + 1) * cw]);
-                for x in 0..cw {
-                    lrow[x] = l0[x].min(l1[x]).min(l2[x]);
-                    hrow[x] = h0[x].max(h1[x]).max(h2[x]);
-                }
+                let l = rows.map(|r| &rlo[r * cw..(r + 1) * cw]);
+                let h = rows.map(|r| &rhi[r * cw..(r + 1) * cw]);
+                extremes_down(l, h, lrow, hrow);
             });
     });
 }
 
+/// `lo` = the minimum of the three rows `l`, `hi` the maximum of the three rows `h`, lane by
+/// lane. (Zipped slices, so that it vectorises: indexed, it ran scalar at 5 ns a pixel.)
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn extremes_down(l: [&[f32]; 3], h: [&[f32]; 3], lo: &mut [f32], hi: &mut [f32]) {
+    for (((o, &a), &b), &c) in lo.iter_mut().zip(l[0]).zip(l[1]).zip(l[2]) {
+        *o = a.min(b).min(c);
+    }
+    for (((o, &a), &b), &c) in hi.iter_mut().zip(h[0]).zip(h[1]).zip(h[2]) {
+        *o = a.max(b).max(c);
+    }
+}
+
 /// `lo[x]` and `hi[x]`: the minimum and the maximum of `c[x − 1 ..= x + 1]` (clamped to the
 /// row).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
 fn extremes3(c: &[f32], lo: &mut [f32], hi: &mut [f32]) {
     let n = c.len();
     if n == 1 {
@@ -1963,13 +1983,16 @@ pub fn fill_from_coarse(
     crate::with_scratch(&SCRATCH, |(lo, hi, trusted)| {
         // Per coarse pixel, once: matched, with a smooth 3x3 neighbourhood.
         extremes3x3(coarse, cw, lo, hi);
-        trusted.clear();
-        trusted.par_extend(
-            coarse_conf
-                .par_iter()
-                .zip(lo.par_iter().zip(&*hi))
-                .map(|(&c, (&lo, &hi))| c > 0.0 && hi - lo <= smooth),
-        );
+        trusted.resize(coarse.len(), false);
+        trusted
+            .par_chunks_mut(cw)
+            .zip(coarse_conf.par_chunks(cw))
+            .zip(lo.par_chunks(cw).zip(hi.par_chunks(cw)))
+            .for_each(|((t, c), (lo, hi))| {
+                for (((t, &c), &lo), &hi) in t.iter_mut().zip(c).zip(lo).zip(hi) {
+                    *t = c > 0.0 && hi - lo <= smooth;
+                }
+            });
         let trusted: &[bool] = trusted;
         fill_from_trusted(disp, occluded, w, coarse, cw, ch, trusted);
     });
@@ -1985,11 +2008,19 @@ fn fill_from_trusted(
     ch: usize,
     trusted: &[bool],
 ) {
+    // Per column: the two coarse columns and the weight of the right one (positions are
+    // >= 0, so truncation is the floor, without a libm call).
+    let cols: Vec<(u32, u32, f32)> = (0..w)
+        .map(|x| {
+            let fx = ((x as f32 - 0.5) / 2.0).clamp(0.0, (cw - 1) as f32);
+            let x0 = fx as usize;
+            ((x0) as u32, (x0 + 1).min(cw - 1) as u32, fx - x0 as f32)
+        })
+        .collect();
     disp.par_chunks_mut(w)
         .zip(occluded.par_chunks(w))
         .enumerate()
         .for_each(|(y, (row, occ))| {
-            // (Positions are >= 0, so truncation is the floor, without a libm call.)
             let fy = ((y as f32 - 0.5) / 2.0).clamp(0.0, (ch - 1) as f32);
             let y0 = fy as usize;
             let (y1, ty) = ((y0 + 1).min(ch - 1), fy - y0 as f32);
@@ -1999,9 +2030,8 @@ fn fill_from_trusted(
                 if !d.is_nan() || occ[x] || !trow[(x / 2).min(cw - 1)] {
                     continue;
                 }
-                let fx = ((x as f32 - 0.5) / 2.0).clamp(0.0, (cw - 1) as f32);
-                let x0 = fx as usize;
-                let (x1, tx) = ((x0 + 1).min(cw - 1), fx - x0 as f32);
+                let (x0, x1, tx) = cols[x];
+                let (x0, x1) = (x0 as usize, x1 as usize);
                 let top = coarse[y0 * cw + x0] * (1.0 - tx) + coarse[y0 * cw + x1] * tx;
                 let bot = coarse[y1 * cw + x0] * (1.0 - tx) + coarse[y1 * cw + x1] * tx;
                 *d = 2.0 * (top * (1.0 - ty) + bot * ty);
