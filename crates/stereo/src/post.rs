@@ -661,9 +661,16 @@ fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool
         .into_par_iter()
         .zip(disp.par_chunks(w))
         .for_each(|(part, row)| {
-            let holes = (0..w as u32).filter(|&x| row[x as usize].is_nan());
-            for (p, x) in part.iter_mut().zip(holes) {
-                *p = x;
+            // Branch-free compaction: every column is written at the next free place, which
+            // moves on only past a hole (a branch per pixel is mispredicted at many holes;
+            // `k < n` is true until the row's last hole).
+            let n = part.len();
+            let mut k = 0;
+            for (x, d) in row.iter().enumerate() {
+                if k < n {
+                    part[k] = x as u32;
+                }
+                k += d.is_nan() as usize;
             }
         });
     // The six sweeps that cross rows, in parallel; `carry[x]` is the last estimate met on the
