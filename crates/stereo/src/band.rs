@@ -1838,13 +1838,9 @@ impl WtaKernel {
     }
 }
 
+// (No AVX-512 clone: that kernel is its own function, `wta_row_avx512`, called once a row.)
 #[allow(clippy::too_many_arguments)]
-#[multiversion(targets(
-    "x86_64+avx512f+avx512bw+avx512vl",
-    "x86_64+avx2",
-    "x86_64+sse4.1",
-    "aarch64+neon"
-))]
+#[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
 fn wta_row(
     f: &[u16],
     b: &[u16],
@@ -2014,7 +2010,7 @@ fn fill_from_trusted(
         .map(|x| {
             let fx = ((x as f32 - 0.5) / 2.0).clamp(0.0, (cw - 1) as f32);
             let x0 = fx as usize;
-            ((x0) as u32, (x0 + 1).min(cw - 1) as u32, fx - x0 as f32)
+            (x0 as u32, (x0 + 1).min(cw - 1) as u32, fx - x0 as f32)
         })
         .collect();
     disp.par_chunks_mut(w)

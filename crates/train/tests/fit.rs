@@ -162,10 +162,11 @@ fn mirroring_teaches_mirrored_maps() {
     // and 0.034, 0.045 and 0.037, against a best constant of 0.24 (the control: 0.54–1.01 on
     // the mirror images, 2.3–4.2 times the constant); on an AMD Zen 5 (AVX-512 kernels) 0.061
     // and 0.088. Near zero the ratio of the two is noisy, so each is also held against half
-    // the constant, which the control misses by a factor of 4 or more. The decoded-box check does not tell this network from a blind
-    // one here (mirror IoU 0.34–0.40 against 0.33–0.47 unmirrored at this config's 4 px
-    // threshold): one slot decoded in one prediction and not in the other scores 0 whatever
-    // the rest, so it measures the decoding as much as the network.
+    // the constant, which the control misses by a factor of 4 or more. The decoded-box check
+    // does not tell this network from a blind one here (mirror IoU 0.34–0.40 against
+    // 0.33–0.47 unmirrored at this config's 4 px threshold): one slot decoded in one
+    // prediction and not in the other scores 0 whatever the rest, so it measures the decoding
+    // as much as the network.
     assert!(m.loss < 0.5 * constant, "loss {} vs {constant}", m.loss);
     assert!(
         m.mirror_loss < 0.5 * constant && m.mirror_loss < 3.0 * m.loss,
