@@ -1509,7 +1509,9 @@ fn min16_of_32(v: &[std::arch::x86_64::__m512i; 16]) -> std::arch::x86_64::__m51
 
 /// [`wta_row_with`] with AVX-512, 16 pixels at a time: each pixel's 32 sums are one
 /// register (out-of-image lanes masked to all ones), the best keys and the best away from
-/// the best's neighbours of all 16 come from [`min16_of_32`], and the margin, the edge tests
+/// the best's neighbours of all 16 come from [`min16_of_32`] with the block's 16 keys held in
+/// registers (the per-pixel part is written out 16 times by a macro: as a loop it kept them
+/// in memory, and the kernel was 1.3x slower), and the margin, the edge tests
 /// and the sub-pixel fit run in 16 f32 lanes — the same operations in the same order as the
 /// portable code, so the same bits. The right view's window ([`RightWindow512`]) is updated
 /// pixel by pixel, in order.
@@ -1537,16 +1539,16 @@ unsafe fn wta_row_avx512(
     let mut best_r = vec![u16::MAX; w + K];
     let mut d_r = vec![u16::MAX; w + K];
     let mut win = RightWindow512::new();
-    // The block's sums, pixel by pixel, with a spare row: the sub-pixel gathers read 32 bits
+    // The block's keys, pixel by pixel, with a spare row: the sub-pixel gathers read 32 bits
     // at u16 index bk + 1 <= 31, two bytes past a row.
     #[repr(C, align(64))]
-    struct Sums([[u16; K]; N + 1]);
-    let mut sums = Sums([[u16::MAX; K]; N + 1]);
+    struct Keys([[u16; K]; N + 1]);
+    let mut stored = Keys([[u16::MAX; K]; N + 1]);
     // SAFETY (whole block): loads of 32 u16 at x · K of `f` and `b` for x < w (asserted
-    // lengths), of the 32-lane tables, and of the block's sums; gathers inside `sums` (masked
-    // to the lanes that read bk − 1 >= 0 and bk + 1 <= 31); stores of at most 16 lanes at x0 of
-    // the rows (masked to the n pixels left); AVX-512 F/BW/VL is enabled here and checked by
-    // the caller.
+    // lengths), of the 32-lane tables, and of the block's keys; gathers inside `stored`
+    // (masked to the lanes that read bk − 1 >= 0 and bk + 1 <= 31); stores of at most 16 lanes
+    // at x0 of the rows (masked to the n pixels left); AVX-512 F/BW/VL is enabled here and
+    // checked by the caller.
     unsafe {
         let ones = _mm512_set1_epi16(-1);
         let lane = _mm512_loadu_si512(LANES.as_ptr() as *const _);
@@ -1556,52 +1558,86 @@ unsafe fn wta_row_avx512(
         while x0 < w {
             let n = (w - x0).min(N);
             let todo: __mmask16 = (u32::MAX >> (32 - n)) as __mmask16;
-            let mut keys = [ones; N];
             let mut live: __mmask16 = 0;
-            let mut valid = [0u32; N];
-            for i in 0..n {
-                let x = x0 + i;
-                // The other pass's row comes from memory: fetch ahead (a prefetch past the
-                // row's end is harmless: it never faults).
-                let ahead = b.as_ptr().wrapping_add((x + PREFETCH) * K) as *const i8;
-                _mm_prefetch::<_MM_HINT_T0>(ahead);
-                let o = *off.get_unchecked(x) as usize;
-                let v_n = K.min((x + 1).saturating_sub(o));
-                valid[i] = v_n as u32;
-                if v_n == 0 {
-                    continue;
-                }
-                live |= 1 << i;
-                // Lanes at k >= valid look outside the image: all ones, no candidate.
-                let inside: __mmask32 = (u32::MAX >> (K - v_n)) as __mmask32;
-                let v = _mm512_mask_add_epi16(
-                    ones,
-                    inside,
-                    _mm512_loadu_si512(f.as_ptr().add(x * K) as *const _),
-                    _mm512_loadu_si512(b.as_ptr().add(x * K) as *const _),
-                );
-                _mm512_store_si512(sums.0[i].as_mut_ptr() as *mut _, v);
-                // Keys `(sum << 5) | k`, as in `wta_pixel_avx2`.
-                keys[i] = _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane);
-                win.place(x + 1 - o, &mut best_r, &mut d_r);
-                win.update(v, o);
+            // One pixel of the block: its keys `(sum << 5) | k` (as in `wta_pixel_avx2`; all
+            // ones at k >= valid, where the band looks outside the image, and for a pixel past
+            // the row's end or with no band inside the image), kept in a register: the block's
+            // 16 stay in registers up to both reductions, with no round trip through memory.
+            // The pixels go in order, as the right view's window needs.
+            macro_rules! pixel {
+                ($i:expr) => {{
+                    let i: usize = $i;
+                    let x = x0 + i;
+                    let o = if i < n {
+                        *off.get_unchecked(x) as usize
+                    } else {
+                        0
+                    };
+                    let v_n = K.min((x + 1).saturating_sub(o));
+                    if i >= n || v_n == 0 {
+                        ones
+                    } else {
+                        // The other pass's row comes from memory: fetch ahead (a prefetch
+                        // past the row's end is harmless: it never faults).
+                        let ahead = b.as_ptr().wrapping_add((x + PREFETCH) * K) as *const i8;
+                        _mm_prefetch::<_MM_HINT_T0>(ahead);
+                        live |= 1 << i;
+                        let inside: __mmask32 = (u32::MAX >> (K - v_n)) as __mmask32;
+                        let v = _mm512_add_epi16(
+                            _mm512_loadu_si512(f.as_ptr().add(x * K) as *const _),
+                            _mm512_loadu_si512(b.as_ptr().add(x * K) as *const _),
+                        );
+                        let key = _mm512_mask_mov_epi16(
+                            ones,
+                            inside,
+                            _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane),
+                        );
+                        // For the sub-pixel gathers.
+                        _mm512_store_si512(stored.0[i].as_mut_ptr() as *mut _, key);
+                        // The window sees the sums with the outside lanes all ones.
+                        win.place(x + 1 - o, &mut best_r, &mut d_r);
+                        win.update(_mm512_mask_mov_epi16(ones, inside, v), o);
+                        key
+                    }
+                }};
             }
+            let keys: [__m512i; N] = [
+                pixel!(0),
+                pixel!(1),
+                pixel!(2),
+                pixel!(3),
+                pixel!(4),
+                pixel!(5),
+                pixel!(6),
+                pixel!(7),
+                pixel!(8),
+                pixel!(9),
+                pixel!(10),
+                pixel!(11),
+                pixel!(12),
+                pixel!(13),
+                pixel!(14),
+                pixel!(15),
+            ];
             let kmin = min16_of_32(&keys);
             let best = _mm512_srli_epi32::<5>(kmin);
             let bk = _mm512_and_si512(kmin, _mm512_set1_epi32(31));
             // The best away from the best and its neighbours: lanes k with k + 1 − bk in
-            // 0 ..= 2 masked to all ones.
-            let mut bks = [0u32; N];
-            _mm512_storeu_si512(bks.as_mut_ptr() as *mut _, bk);
+            // 0 ..= 2 masked to all ones; pixel i's bk comes from u16 lane 2i of `bk`.
             let away: [__m512i; N] = std::array::from_fn(|i| {
-                let v = _mm512_load_si512(sums.0[i].as_ptr() as *const _);
-                let near = _mm512_cmple_epu16_mask(
-                    _mm512_sub_epi16(lane1, _mm512_set1_epi16(bks[i] as i16)),
-                    _mm512_set1_epi16(2),
-                );
-                _mm512_mask_mov_epi16(v, near, ones)
+                let bki = _mm512_permutexvar_epi16(_mm512_set1_epi16(2 * i as i16), bk);
+                let near =
+                    _mm512_cmple_epu16_mask(_mm512_sub_epi16(lane1, bki), _mm512_set1_epi16(2));
+                _mm512_mask_mov_epi16(keys[i], near, ones)
             });
-            let second = min16_of_32(&away);
+            // Keys order by sum first: the least key away holds the least sum away; all ones
+            // where nothing is left (what the sums themselves gave: all ones outside).
+            let skey = min16_of_32(&away);
+            let second = _mm512_mask_mov_epi32(
+                _mm512_srli_epi32::<5>(skey),
+                _mm512_cmpeq_epi32_mask(skey, _mm512_set1_epi32(0xFFFF)),
+                _mm512_set1_epi32(0xFFFF),
+            );
             // m = (second − best, saturating) / max(best, 1).
             let diff = _mm512_sub_epi32(_mm512_max_epu32(second, best), best);
             let m = _mm512_div_ps(
@@ -1631,11 +1667,21 @@ unsafe fn wta_row_avx512(
             let keep = live & unique & !at_edge;
             // Sub-pixel: the equiangular fit through s[bk − 1], s[bk] = best, s[bk + 1],
             // where bk > 0 and bk + 1 < valid.
-            let valid = _mm512_loadu_si512(valid.as_ptr() as *const _);
+            // valid = min(K, max(0, x + 1 − o)), as per pixel above.
+            let valid = _mm512_min_epi32(
+                _mm512_max_epi32(
+                    _mm512_sub_epi32(
+                        _mm512_add_epi32(_mm512_set1_epi32(x0 as i32 + 1), lane32),
+                        o,
+                    ),
+                    zero,
+                ),
+                _mm512_set1_epi32(K as i32),
+            );
             let fit = keep
                 & _mm512_cmpgt_epi32_mask(bk, zero)
                 & _mm512_cmplt_epi32_mask(_mm512_add_epi32(bk, _mm512_set1_epi32(1)), valid);
-            // Byte offsets of s[bk − 1] and s[bk + 1] in `sums`.
+            // Byte offsets of the keys at bk − 1 and bk + 1 in `stored`.
             let row = _mm512_slli_epi32::<6>(lane32);
             let at_lo = _mm512_add_epi32(
                 row,
@@ -1645,16 +1691,17 @@ unsafe fn wta_row_avx512(
                 row,
                 _mm512_slli_epi32::<1>(_mm512_add_epi32(bk, _mm512_set1_epi32(1))),
             );
-            let base = sums.0.as_ptr() as *const i32;
+            let base = stored.0.as_ptr() as *const i32;
             let low16 = _mm512_set1_epi32(0xFFFF);
-            let a = _mm512_and_si512(
+            // Sums from keys (inside lanes only: `fit` keeps bk + 1 < valid).
+            let a = _mm512_srli_epi32::<5>(_mm512_and_si512(
                 _mm512_mask_i32gather_epi32::<1>(zero, fit, at_lo, base),
                 low16,
-            );
-            let c = _mm512_and_si512(
+            ));
+            let c = _mm512_srli_epi32::<5>(_mm512_and_si512(
                 _mm512_mask_i32gather_epi32::<1>(zero, fit, at_hi, base),
                 low16,
-            );
+            ));
             let (a, c0, c) = (
                 _mm512_cvtepi32_ps(a),
                 _mm512_cvtepi32_ps(best),
@@ -1730,17 +1777,18 @@ impl RightWindow512 {
             self.at = at;
             return;
         }
-        // By value: a window whose address escaped into a call would live in memory, and
-        // its masked updates would then be masked stores, which the next pixel's loads
-        // cannot forward from (a stall per pixel).
+        // By value: a window whose address escaped would live in memory, and its masked
+        // updates would then be masked stores, which the next pixel's loads cannot forward
+        // from (a stall per pixel).
         let mut moved = RightWindow512 { ..*self };
         moved.reload(at, best_r, d_r);
         *self = moved;
     }
 
-    /// The rare move: write the window back and load it at `at`.
+    /// The rare move: write the window back and load it at `at`. Inlined: as a call it
+    /// made the block's keys, live in registers across it, spill (the kernel 10 % slower).
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    #[inline(never)]
+    #[inline]
     fn reload(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
         use std::arch::x86_64::*;
         self.flush(best_r, d_r);
