@@ -19,6 +19,7 @@ pub mod sgm;
 use deepfly_core::FrameSize;
 use deepfly_core::disparity::{DisparityMap, NormaliseConfig, normalise};
 use image::GrayImage;
+use multiversion::multiversion;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -210,19 +211,32 @@ pub(crate) use deepfly_core::scratch::with_scratch;
 /// Smallest image side accepted.
 pub const MIN_SIDE: u32 = 16;
 
-/// Standard deviation of the intensities, from exact integer sums (one pass; vectorises).
+/// Standard deviation of the intensities, from exact integer sums (one pass).
 fn spread(img: &GrayImage) -> f32 {
     let px = img.as_raw();
     let n = px.len() as f64;
-    let (s, s2) = px.chunks(4096).fold((0u64, 0u64), |(s, s2), c| {
+    let (s, s2) = sums(px);
+    let mean = s as f64 / n;
+    (s2 as f64 / n - mean * mean).max(0.0).sqrt() as f32
+}
+
+/// The sum and the sum of squares of `px`. Built for AVX-512 and AVX2 (the baseline SSE2
+/// version took 0.2 ms a frame, both images at both levels of the pyramid).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn sums(px: &[u8]) -> (u64, u64) {
+    // Chunks of 4096: u32 sums of squares cannot overflow (4096 · 255² < 2³²).
+    px.chunks(4096).fold((0u64, 0u64), |(s, s2), c| {
         let (a, b) = c.iter().fold((0u32, 0u32), |(a, b), &v| {
             let v = v as u32;
             (a + v, b + v * v)
         });
         (s + a as u64, s2 + b as u64)
-    });
-    let mean = s as f64 / n;
-    (s2 as f64 / n - mean * mean).max(0.0).sqrt() as f32
+    })
 }
 
 /// Checks a pair before matching.
@@ -240,8 +254,8 @@ pub fn check_pair(left: &GrayImage, right: &GrayImage) -> Result<(), StereoError
             min: MIN_SIDE,
         });
     }
-    for (which, img) in [("left", left), ("right", right)] {
-        let s = spread(img);
+    let (sl, sr) = rayon::join(|| spread(left), || spread(right));
+    for (which, s) in [("left", sl), ("right", sr)] {
         if s < 1.0 {
             return Err(StereoError::NoTexture { which, spread: s });
         }
