@@ -387,6 +387,10 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
     }
 }
 
+/// Makes a row kernel (`row_avx2`, `row_avx512`: the same code under two sets of target
+/// features, the second with the sums in AVX-512 registers; a shared `#[inline(always)]`
+/// body left its intrinsics uninlined, 25x slower).
+///
 /// One whole row of a pass with AVX2: per pixel, in scan order, the vertical and both
 /// diagonal steps (from the previous row), the horizontal step (from the previous pixel) and
 /// the sum of the four paths. One loop for all four lets the out-of-order core run the
@@ -406,19 +410,23 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
 /// formed in vector registers from broadcast loads: no per-pixel intensity differences, table
 /// lookups or scalar saturation (about 15 % fewer instructions a pixel; the portable path
 /// still looks P2 up from the image, and the tests hold the two equal).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
-    crow: &[[u8; K]],
-    (o, op): (&[u16], &[u16]),
-    p2: [&[u8]; 4],
-    p1: u8,
-    prev: &[Paths],
-    cur: &mut [Paths],
-    shifts: &mut [u32],
-    orow: &mut [u16],
-) {
+macro_rules! row_kernel {
+    ($(#[$attr:meta])* $name:ident, $wide:expr) => {
+        $(#[$attr])*
+        #[cfg(target_arch = "x86_64")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $name<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
+            crow: &[[u8; K]],
+            (o, op): (&[u16], &[u16]),
+            p2: [&[u8]; 4],
+            p1: u8,
+            prev: &[Paths],
+            cur: &mut [Paths],
+            shifts: &mut [u32],
+            orow: &mut [u16],
+        ) {
+            /// The sums widened and added in AVX-512 registers.
+            const WIDE: bool = $wide;
     use std::arch::x86_64::*;
     const { assert!(K == 32) };
     let w = crow.len();
@@ -623,6 +631,17 @@ unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
                     _mm256_extracti128_si256::<1>(v)
                 })
             };
+            if WIDE {
+                let z = |v: __m256i| _mm512_cvtepu8_epi16(v);
+                let hv = _mm512_add_epi16(z(v), z(vv));
+                let sum = if DIAG {
+                    _mm512_add_epi16(hv, _mm512_add_epi16(z(va), z(vb)))
+                } else {
+                    hv
+                };
+                _mm512_storeu_si512(orow.as_mut_ptr().add(x * K) as *mut _, sum);
+                continue;
+            }
             for h in 0..2 {
                 let hv = _mm256_add_epi16(wide(v, h), wide(vv, h));
                 let sum = if DIAG {
@@ -634,7 +653,23 @@ unsafe fn row_avx2<const FORWARD: bool, const DIAG: bool, const FIRST: bool>(
             }
         }
     }
+        }
+    };
 }
+
+row_kernel!(
+    /// The row kernel with AVX2 (see [`row_kernel`]).
+    #[target_feature(enable = "avx2")]
+    row_avx2,
+    false
+);
+row_kernel!(
+    /// [`row_avx2`] with the four paths' sum widened and added in AVX-512 registers (one
+    /// widening of 32 lanes per path, not two halves and an extract: the pass 7 % faster).
+    #[target_feature(enable = "avx2,avx512f,avx512bw")]
+    row_avx512,
+    true
+);
 
 /// Per column x of a row: the band shifts of the vertical step and of the diagonal steps
 /// from x − 1 and x + 1 (`o(x) − o'(x)`, `o(x) − o'(x − 1)`, `o(x) − o'(x + 1)`, `o'` the
@@ -826,7 +861,7 @@ pub struct PassInput<'a> {
 #[derive(Clone)]
 pub struct PassState {
     forward: bool,
-    avx2: bool,
+    kernel: PassKernel,
     next: usize,
     lut: [u8; 256],
     /// The previous row's and this row's vertical and diagonal states.
@@ -852,14 +887,10 @@ impl PassState {
     /// A pass over `w` columns, top to bottom and left to right when `forward`, else the
     /// mirror image.
     pub fn new(w: usize, pen: Penalties, forward: bool) -> Self {
-        #[cfg(target_arch = "x86_64")]
-        let avx2 = std::arch::is_x86_feature_detected!("avx2");
-        #[cfg(not(target_arch = "x86_64"))]
-        let avx2 = false;
-        Self::with_kernels(w, pen, forward, avx2)
+        Self::with_kernels(w, pen, forward, PassKernel::detect())
     }
 
-    fn with_kernels(w: usize, pen: Penalties, forward: bool, avx2: bool) -> Self {
+    fn with_kernels(w: usize, pen: Penalties, forward: bool, kernel: PassKernel) -> Self {
         let empty = fresh_state();
         let paths = Paths {
             v: empty,
@@ -868,7 +899,7 @@ impl PassState {
         };
         Self {
             forward,
-            avx2,
+            kernel,
             next: 0,
             lut: std::array::from_fn(|d| pen.p2_between(0, d as u8)),
             prev: vec![paths; w],
@@ -882,7 +913,7 @@ impl PassState {
     /// (the sentinel padding is never written after creation).
     pub fn reset(&mut self, w: usize, pen: Penalties, forward: bool) {
         if self.prev.len() != w {
-            *self = Self::with_kernels(w, pen, forward, self.avx2);
+            *self = Self::with_kernels(w, pen, forward, self.kernel);
             return;
         }
         self.forward = forward;
@@ -906,6 +937,51 @@ impl PassState {
     }
 }
 
+/// The pass's row kernels: portable code, AVX2 ([`row_avx2`]), or AVX2 with the sums in
+/// AVX-512 registers ([`row_avx512`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PassKernel {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl PassKernel {
+    /// The widest kernel this CPU runs.
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("avx512f") && has!("avx512bw") {
+                return PassKernel::Avx512;
+            }
+            if has!("avx2") {
+                return PassKernel::Avx2;
+            }
+        }
+        PassKernel::Portable
+    }
+
+    /// Every kernel this CPU runs (the tests hold them equal).
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        #[allow(unused_mut)]
+        let mut v = vec![PassKernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                v.push(PassKernel::Avx2);
+            }
+            if PassKernel::detect() == PassKernel::Avx512 {
+                v.push(PassKernel::Avx512);
+            }
+        }
+        v
+    }
+}
+
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
 fn pass_row(st: &mut PassState, input: &PassInput, p2: &P2Maps, out: &mut [u16]) {
     pass_row_body(st, input, p2, out)
@@ -922,7 +998,8 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
         diagonals,
     } = *input;
     let Dims { w, h, .. } = dims;
-    let (forward, avx2, ys) = (st.forward, st.avx2, st.next);
+    let (forward, kernel, ys) = (st.forward, st.kernel, st.next);
+    let avx2 = kernel != PassKernel::Portable;
     st.next += 1;
     let p1 = pen.p1 as u8;
     let lut = st.lut;
@@ -941,17 +1018,36 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
     let orow = &mut out[..w * K];
     #[cfg(target_arch = "x86_64")]
     if avx2 {
-        let row = match (forward, diagonals, ys == 0) {
-            (true, true, false) => row_avx2::<true, true, false>,
-            (true, true, true) => row_avx2::<true, true, true>,
-            (true, false, false) => row_avx2::<true, false, false>,
-            (true, false, true) => row_avx2::<true, false, true>,
-            (false, true, false) => row_avx2::<false, true, false>,
-            (false, true, true) => row_avx2::<false, true, true>,
-            (false, false, false) => row_avx2::<false, false, false>,
-            (false, false, true) => row_avx2::<false, false, true>,
+        type Row = unsafe fn(
+            &[[u8; K]],
+            (&[u16], &[u16]),
+            [&[u8]; 4],
+            u8,
+            &[Paths],
+            &mut [Paths],
+            &mut [u32],
+            &mut [u16],
+        );
+        macro_rules! pick {
+            ($f:ident) => {
+                match (forward, diagonals, ys == 0) {
+                    (true, true, false) => $f::<true, true, false> as Row,
+                    (true, true, true) => $f::<true, true, true>,
+                    (true, false, false) => $f::<true, false, false>,
+                    (true, false, true) => $f::<true, false, true>,
+                    (false, true, false) => $f::<false, true, false>,
+                    (false, true, true) => $f::<false, true, true>,
+                    (false, false, false) => $f::<false, false, false>,
+                    (false, false, true) => $f::<false, false, true>,
+                }
+            };
+        }
+        let row = if kernel == PassKernel::Avx512 {
+            pick!(row_avx512)
+        } else {
+            pick!(row_avx2)
         };
-        // SAFETY: only with AVX2, which the CPU reports.
+        // SAFETY: only with the features of the kernel, which the CPU reports.
         let shifts = &mut st.shifts[..w];
         unsafe {
             row(
@@ -2293,12 +2389,20 @@ mod tests {
         let mut sums = Vec::new();
         let p2 = P2Maps::of(&input);
         for forward in [true, false] {
-            let (mut a, mut b) = (vec![0u16; w * h * K], vec![0u16; w * h * K]);
-            let mut st = PassState::with_kernels(w, pen, forward, false);
-            for _ in 0..h {
-                let y = st.next_row(h);
-                st.row(&input, &p2, &mut a[y * w * K..(y + 1) * w * K]);
+            let run = |kernel| {
+                let mut a = vec![0u16; w * h * K];
+                let mut st = PassState::with_kernels(w, pen, forward, kernel);
+                for _ in 0..h {
+                    let y = st.next_row(h);
+                    st.row(&input, &p2, &mut a[y * w * K..(y + 1) * w * K]);
+                }
+                a
+            };
+            let a = run(PassKernel::Portable);
+            for kernel in PassKernel::available() {
+                assert_eq!(a, run(kernel), "{kernel:?}");
             }
+            let mut b = vec![0u16; w * h * K];
             pass(&input, forward, &mut b);
             assert_eq!(a, b);
             sums.push(a);
@@ -2390,18 +2494,14 @@ mod tests {
                 }
             }
             let p2 = P2Maps::of(&input);
-            for avx2 in [false, true] {
-                #[cfg(target_arch = "x86_64")]
-                let avx2 = avx2 && std::arch::is_x86_feature_detected!("avx2");
-                #[cfg(not(target_arch = "x86_64"))]
-                let avx2 = avx2 && false;
+            for kernel in PassKernel::available() {
                 let mut got = vec![0u16; w * h * K];
-                let mut st = PassState::with_kernels(w, pen, forward, avx2);
+                let mut st = PassState::with_kernels(w, pen, forward, kernel);
                 for _ in 0..h {
                     let y = st.next_row(h);
                     st.row(&input, &p2, &mut got[y * w * K..(y + 1) * w * K]);
                 }
-                assert_eq!(got, want, "forward {forward}, AVX2 {avx2}");
+                assert_eq!(got, want, "forward {forward}, {kernel:?}");
             }
         }
     }
