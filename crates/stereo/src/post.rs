@@ -458,143 +458,252 @@ fn lr_row_avx2(l: &mut [f32], r: &[f32], tol: f32, occ: &mut [bool]) {
 /// smaller than `max_size` pixels: isolated blobs are usually wrong matches.
 ///
 /// Connected components by union-find over row runs (a run: consecutive estimates of a row,
-/// each within `max_diff` of the last), the same regions a flood fill finds: runs are made
-/// row by row in parallel, joined where a pixel and the one above it are within `max_diff`,
-/// and the runs of small components cleared row by row in parallel.
+/// each within `max_diff` of the last), the same regions a flood fill finds. Each row becomes
+/// three bit masks (estimates, run starts, and pixels within `max_diff` of the one above),
+/// built in vector lanes; a row's runs are read off its masks a run at a time, not a pixel at
+/// a time, so smooth rows of a few long runs cost little. Runs of consecutive rows are joined
+/// where they overlap and a pixel of the overlap is close to the one above it. Rows are
+/// masked, listed and cleared in parallel, and the joins run in two halves at once.
 pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
     if max_size == 0 || w == 0 || h == 0 {
         return;
     }
-    // Per pixel: the run it belongs to (the index of the run's first pixel; NO_RUN where there
-    // is no estimate); per run start: its union-find parent and its component's size. Kept
-    // per thread: fresh memory would be page-faulted in every call.
+    assert!(disp.len() == w * h && w < u16::MAX as usize && w * h < u32::MAX as usize);
+    // Kept per thread: fresh memory would be page-faulted in every call.
     thread_local! {
-        static RUNS: std::cell::RefCell<(Vec<u32>, Vec<u32>, Vec<u32>)> =
-            const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+        static SPECKLES: std::cell::RefCell<Speckles> = std::cell::RefCell::default();
     }
-    const NO_RUN: u32 = u32::MAX;
-    assert!(w * h < NO_RUN as usize, "a map of under 2^32 pixels");
-    crate::with_scratch(&RUNS, |(run, parent, size)| {
-        // Every pixel's run, and every run start's parent and size, are written below before
-        // they are read: no need to clear what the last call left, nor (taking a prefix) to
-        // zero what a smaller map left.
-        let n = w * h;
-        for v in [&mut *run, &mut *parent, &mut *size] {
-            if v.len() < n {
-                v.resize(n, 0);
-            }
+    crate::with_scratch(&SPECKLES, |sp| sp.run(disp, w, h, max_size, max_diff));
+}
+
+/// The working memory of [`remove_speckles`]: per row, `words` u64 of each mask, and room
+/// for `cap` = w runs (each pixel may start one); runs are numbered `y · cap + i`, so that
+/// the halves of the image own separate ranges.
+#[derive(Debug, Default)]
+struct Speckles {
+    valid: Vec<u64>,
+    starts: Vec<u64>,
+    close: Vec<u64>,
+    count: Vec<u32>,
+    start: Vec<u16>,
+    end: Vec<u16>,
+    parent: Vec<u32>,
+    size: Vec<u32>,
+}
+
+impl Speckles {
+    fn run(&mut self, disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
+        let words = w.div_ceil(64);
+        let cap = w;
+        for v in [&mut self.valid, &mut self.starts, &mut self.close] {
+            v.resize(h * words, 0);
         }
-        let (run, parent, size) = (&mut run[..n], &mut parent[..n], &mut size[..n]);
-        disp.par_chunks(w)
-            .zip(run.par_chunks_mut(w))
-            .zip(parent.par_chunks_mut(w).zip(size.par_chunks_mut(w)))
+        self.count.resize(h, 0);
+        for v in [&mut self.parent, &mut self.size] {
+            v.resize(h * cap, 0);
+        }
+        for v in [&mut self.start, &mut self.end] {
+            v.resize(h * cap, 0);
+        }
+        // 1. Masks and runs, rows in parallel.
+        let d: &[f32] = disp;
+        self.valid
+            .par_chunks_mut(words)
+            .zip(self.starts.par_chunks_mut(words))
+            .zip(self.close.par_chunks_mut(words))
+            .zip(self.count.par_iter_mut())
+            .zip(
+                self.start
+                    .par_chunks_mut(cap)
+                    .zip(self.end.par_chunks_mut(cap)),
+            )
+            .zip(
+                self.parent
+                    .par_chunks_mut(cap)
+                    .zip(self.size.par_chunks_mut(cap)),
+            )
             .enumerate()
-            .for_each(|(y, ((row, run), (parent, size)))| {
-                // The current run's first column (None after a pixel without an estimate).
-                let mut start: Option<usize> = None;
-                for x in 0..w {
-                    let d = row[x];
-                    let joins = start.is_some() && (d - row[x - 1]).abs() <= max_diff;
-                    if !joins {
-                        if let Some(s) = start {
-                            size[s] = (x - s) as u32;
-                        }
-                        if d.is_nan() {
-                            start = None;
-                            run[x] = NO_RUN;
-                            continue;
-                        }
-                        start = Some(x);
-                        parent[x] = (y * w + x) as u32;
+            .for_each(
+                |(y, (((((valid, starts), close), count), (start, end)), (parent, size)))| {
+                    let row = &d[y * w..(y + 1) * w];
+                    let above = (y > 0).then(|| &d[(y - 1) * w..y * w]);
+                    row_masks(row, above, max_diff, valid, starts, close);
+                    let n = list_runs(valid, starts, start, end);
+                    *count = n as u32;
+                    for i in 0..n {
+                        parent[i] = (y * cap + i) as u32;
+                        size[i] = (end[i] - start[i]) as u32;
                     }
-                    run[x] = (y * w + start.unwrap_or(x)) as u32;
+                },
+            );
+        // 2. Joins of rows y − 1 and y: the two halves of the map in parallel (each only
+        //    touches the runs of its rows), then the rows where they meet.
+        let (start, end, close, count) = (&self.start, &self.end, &self.close, &self.count);
+        let join = |parent: &mut [u32], size: &mut [u32], base: usize, y: usize| {
+            let (a0, b0) = ((y - 1) * cap, y * cap);
+            let (na, nb) = (count[y - 1] as usize, count[y] as usize);
+            let close = &close[y * words..(y + 1) * words];
+            let (mut i, mut j) = (0, 0);
+            while i < na && j < nb {
+                let (sa, ea) = (start[a0 + i] as usize, end[a0 + i] as usize);
+                let (sb, eb) = (start[b0 + j] as usize, end[b0 + j] as usize);
+                let (lo, hi) = (sa.max(sb), ea.min(eb));
+                if lo < hi && any_in(close, lo, hi) {
+                    union(parent, size, base, (a0 + i) as u32, (b0 + j) as u32);
                 }
-                if let Some(s) = start {
-                    size[s] = (w - s) as u32;
+                // The run that ends first meets no later run of the other row.
+                if ea <= eb {
+                    i += 1;
                 }
-            });
-        // Join the runs of rows y − 1 and y wherever a pixel and the one above it agree: the
-        // two halves of the map in parallel (each only touches the runs of its rows), then
-        // the rows where they meet.
-        // The components (and so what is cleared) do not depend on the order of the unions
-        // or on repeated ones, so the pixels are first sifted in vector lanes: a union only
-        // where the two agree and the pixel before did not join the same two runs already.
-        let join = |parent: &mut [u32],
-                    size: &mut [u32],
-                    base: usize,
-                    y: usize,
-                    (close, need): &mut (Vec<u8>, Vec<u8>)| {
-            let (above, here) = (&run[(y - 1) * w..y * w], &run[y * w..(y + 1) * w]);
-            let (da, dh) = (&disp[(y - 1) * w..y * w], &disp[y * w..(y + 1) * w]);
-            close.resize(w, 0);
-            need.resize(w, 0);
-            // Both estimates (NaN otherwise: no run) within `max_diff`.
-            for ((c, &a), &b) in close.iter_mut().zip(da).zip(dh) {
-                *c = ((b - a).abs() <= max_diff) as u8;
-            }
-            need[0] = close[0];
-            for x in 1..w {
-                let same = (above[x] == above[x - 1]) & (here[x] == here[x - 1]);
-                need[x] = close[x] & !(close[x - 1] & same as u8) & 1;
-            }
-            for (i, chunk) in need.chunks(8).enumerate() {
-                let mut bits = chunk
-                    .iter()
-                    .enumerate()
-                    .fold(0u64, |a, (j, &v)| a | (v as u64) << (8 * j));
-                while bits != 0 {
-                    let x = 8 * i + bits.trailing_zeros() as usize / 8;
-                    bits &= bits - 1;
-                    union(parent, size, base, above[x], here[x]);
+                if eb <= ea {
+                    j += 1;
                 }
             }
         };
         let m = h / 2;
         {
-            let (p_top, p_bottom) = parent.split_at_mut(m * w);
-            let (s_top, s_bottom) = size.split_at_mut(m * w);
+            let (p_top, p_bottom) = self.parent.split_at_mut(m * cap);
+            let (s_top, s_bottom) = self.size.split_at_mut(m * cap);
             rayon::join(
-                || {
-                    let mut masks = Default::default();
-                    (1..m).for_each(|y| join(p_top, s_top, 0, y, &mut masks))
-                },
-                || {
-                    let mut masks = Default::default();
-                    (m + 1..h).for_each(|y| join(p_bottom, s_bottom, m * w, y, &mut masks))
-                },
+                || (1..m).for_each(|y| join(p_top, s_top, 0, y)),
+                || (m + 1..h).for_each(|y| join(p_bottom, s_bottom, m * cap, y)),
             );
         }
         if m >= 1 {
-            join(parent, size, 0, m, &mut Default::default());
+            join(&mut self.parent, &mut self.size, 0, m);
         }
-        // Clear the runs whose component is small (roots read only, so rows in parallel).
-        let (parent, size): (&[u32], &[u32]) = (parent, size);
+        // 3. Clear the runs whose component is small (roots read only, so rows in parallel).
+        let (parent, size): (&[u32], &[u32]) = (&self.parent, &self.size);
         let root = |mut r: u32| {
             while parent[r as usize] != r {
                 r = parent[r as usize];
             }
             r as usize
         };
-        disp.par_chunks_mut(w)
-            .zip(run.par_chunks(w))
-            .for_each(|(row, run)| {
-                let mut x = 0;
-                while x < w {
-                    let r = run[x];
-                    let mut end = x + 1;
-                    while end < w && run[end] == r {
-                        end += 1;
-                    }
-                    if r != NO_RUN && (size[root(r)] as usize) < max_size {
-                        row[x..end].fill(NONE);
-                    }
-                    x = end;
+        disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for i in 0..count[y] as usize {
+                let r = y * cap + i;
+                if (size[root(r as u32)] as usize) < max_size {
+                    row[start[r] as usize..end[r] as usize].fill(NONE);
                 }
-            });
-    });
+            }
+        });
+    }
 }
 
-/// Union by size with path halving over run starts ([`remove_speckles`]); `parent` and
+/// One row's masks ([`remove_speckles`]), bit x of word x / 64: `valid`, an estimate at x;
+/// `starts`, a run starts at x (an estimate not within `max_diff` of an estimate at x − 1);
+/// `close`, estimates at x here and above within `max_diff` (none on the first row). Bits
+/// past the row's end are clear.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn row_masks(
+    row: &[f32],
+    above: Option<&[f32]>,
+    max_diff: f32,
+    valid: &mut [u64],
+    starts: &mut [u64],
+    close: &mut [u64],
+) {
+    // Flags a byte a pixel (zipped slices, so that the loops vectorise), then packed eight
+    // to a byte.
+    let w = row.len();
+    debug_assert!(w.div_ceil(64) == valid.len());
+    let near = |a: f32, b: f32| ((a - b).abs() <= max_diff) as u8;
+    for (k, chunk) in row.chunks(64).enumerate() {
+        let (x0, n) = (64 * k, chunk.len());
+        let mut f = [[0u8; 64]; 3];
+        for (v, &d) in f[0].iter_mut().zip(chunk) {
+            *v = !d.is_nan() as u8;
+        }
+        // The previous pixel of each: x0 − 1 .. (none before the row's first).
+        let (from, prev) = if x0 == 0 {
+            f[1][0] = f[0][0];
+            (1, &row[..n - 1])
+        } else {
+            (0, &row[x0 - 1..x0 - 1 + n])
+        };
+        let [fv, fs, fc] = &mut f;
+        for ((s, &v), (&d, &p)) in fs[from..n]
+            .iter_mut()
+            .zip(&fv[from..n])
+            .zip(chunk[from..].iter().zip(prev))
+        {
+            *s = v & (1 - near(d, p));
+        }
+        if let Some(a) = above {
+            for ((c, &d), &u) in fc.iter_mut().zip(chunk).zip(&a[x0..x0 + n]) {
+                *c = near(d, u);
+            }
+        }
+        valid[k] = pack_bits(fv);
+        starts[k] = pack_bits(fs);
+        close[k] = pack_bits(fc);
+    }
+}
+
+/// 64 flags (0 or 1) as the bits of a u64, flag i at bit i: eight at a time by a multiply
+/// (byte i of x times 0x0102040810204080 lands on bit 56 + i, with no carries).
+#[inline(always)]
+fn pack_bits(f: &[u8; 64]) -> u64 {
+    let mut bits = 0u64;
+    for (j, c) in f.chunks_exact(8).enumerate() {
+        let x = u64::from_le_bytes(c.try_into().expect("8 bytes"));
+        bits |= (x.wrapping_mul(0x0102_0408_1020_4080) >> 56) << (8 * j);
+    }
+    bits
+}
+
+/// The runs of a row from its masks: run i covers `start[i] .. end[i]`; returns their count.
+/// A run starts at a start bit and ends before the next start or the next pixel without an
+/// estimate (the bits past the row's end count as such).
+fn list_runs(valid: &[u64], starts: &[u64], start: &mut [u16], end: &mut [u16]) -> usize {
+    let words = valid.len();
+    // Stops: where a run cannot continue. Ends: the last pixel of a run, where the next one
+    // is a stop.
+    let stop = |k: usize| {
+        if k < words {
+            starts[k] | !valid[k]
+        } else {
+            u64::MAX
+        }
+    };
+    let (mut n, mut m) = (0, 0);
+    for k in 0..words {
+        let mut s = starts[k];
+        while s != 0 {
+            start[n] = (64 * k + s.trailing_zeros() as usize) as u16;
+            n += 1;
+            s &= s - 1;
+        }
+        let mut e = valid[k] & (stop(k) >> 1 | stop(k + 1) << 63);
+        while e != 0 {
+            end[m] = (64 * k + e.trailing_zeros() as usize + 1) as u16;
+            m += 1;
+            e &= e - 1;
+        }
+    }
+    debug_assert_eq!(n, m);
+    n
+}
+
+/// Whether any bit in `lo .. hi` of the mask is set.
+#[inline]
+fn any_in(bits: &[u64], lo: usize, hi: usize) -> bool {
+    let (wl, wh) = (lo / 64, (hi - 1) / 64);
+    let low = u64::MAX << (lo % 64);
+    let high = u64::MAX >> (63 - (hi - 1) % 64);
+    if wl == wh {
+        return bits[wl] & low & high != 0;
+    }
+    bits[wl] & low != 0 || bits[wl + 1..wh].iter().any(|&b| b != 0) || bits[wh] & high != 0
+}
+
+/// Union by size with path halving over runs ([`remove_speckles`]); `parent` and
 /// `size` hold the entries from index `base` on.
 fn union(parent: &mut [u32], size: &mut [u32], base: usize, a: u32, b: u32) {
     let mut find = |x: u32| {
@@ -1646,7 +1755,19 @@ mod tests {
             rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
             rng >> 16
         };
-        for (w, h) in [(37, 24), (50, 7), (13, 2), (8, 1), (1, 9), (120, 90)] {
+        // (Widths of one, two and four mask words, on and off a word's end.)
+        for (w, h) in [
+            (37, 24),
+            (50, 7),
+            (13, 2),
+            (8, 1),
+            (1, 9),
+            (120, 90),
+            (64, 5),
+            (65, 6),
+            (128, 4),
+            (200, 9),
+        ] {
             let blobs: Vec<f32> = (0..w * h)
                 .map(|_| {
                     let v = next() % 7;
