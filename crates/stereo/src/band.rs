@@ -1632,8 +1632,17 @@ unsafe fn wta_row_avx512(
     let w = lrow.len();
     assert!(f.len() >= w * K && b.len() >= w * K && off.len() >= w);
     assert!(rrow.len() == w && mrow.len() == w && d_count < 1 << 15);
-    let mut best_r = vec![u16::MAX; w + K];
-    let mut d_r = vec![u16::MAX; w + K];
+    // The right view's rows, kept per thread (a fresh pair a row was ~1 % of a frame in
+    // malloc and free).
+    thread_local! {
+        static RIGHT: std::cell::RefCell<(Vec<u16>, Vec<u16>)> =
+            const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    }
+    let (mut best_r, mut d_r) = RIGHT.with_borrow_mut(std::mem::take);
+    for v in [&mut best_r, &mut d_r] {
+        v.clear();
+        v.resize(w + K, u16::MAX);
+    }
     let mut win = RightWindow512::new();
     // The block's keys, pixel by pixel, with a spare row: the sub-pixel gathers read 32 bits
     // at u16 index bk + 1 <= 31, two bytes past a row.
@@ -1826,6 +1835,7 @@ unsafe fn wta_row_avx512(
     for (r, &d) in rrow.iter_mut().zip(&d_r[K..]) {
         *r = if d == u16::MAX { NONE } else { d as f32 };
     }
+    RIGHT.with_borrow_mut(|kept| *kept = (best_r, d_r));
 }
 
 /// [`RightWindow`] in one AVX-512 register each for the sums and the disparities.

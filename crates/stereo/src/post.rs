@@ -361,7 +361,7 @@ pub fn left_right_check_into(
     tol: f32,
     occluded: &mut Vec<bool>,
 ) {
-    occluded.clear();
+    // Every value is written below: no need to clear what the last call left.
     occluded.resize(left.len(), false);
     left.par_chunks_mut(w)
         .zip(right.par_chunks(w))
@@ -495,33 +495,37 @@ impl Speckles {
     fn run(&mut self, disp: &mut [f32], w: usize, h: usize, max_size: usize, max_diff: f32) {
         let words = w.div_ceil(64);
         let cap = w;
-        for v in [&mut self.valid, &mut self.starts, &mut self.close] {
-            v.resize(h * words, 0);
+        // Every value read below is written first: the buffers only grow (the two levels of
+        // the pyramid alternate on one thread, and a shrink and regrow would zero them).
+        fn at_least<T: Copy + Default>(v: &mut Vec<T>, n: usize) -> &mut [T] {
+            if v.len() < n {
+                v.resize(n, T::default());
+            }
+            &mut v[..n]
         }
-        self.count.resize(h, 0);
-        for v in [&mut self.parent, &mut self.size] {
-            v.resize(h * cap, 0);
-        }
-        for v in [&mut self.start, &mut self.end] {
-            v.resize(h * cap, 0);
-        }
+        let (valid, starts, close) = (
+            at_least(&mut self.valid, h * words),
+            at_least(&mut self.starts, h * words),
+            at_least(&mut self.close, h * words),
+        );
+        let count = at_least(&mut self.count, h);
+        let (start, end) = (
+            at_least(&mut self.start, h * cap),
+            at_least(&mut self.end, h * cap),
+        );
+        let (parent, size) = (
+            at_least(&mut self.parent, h * cap),
+            at_least(&mut self.size, h * cap),
+        );
         // 1. Masks and runs, rows in parallel.
         let d: &[f32] = disp;
-        self.valid
+        valid
             .par_chunks_mut(words)
-            .zip(self.starts.par_chunks_mut(words))
-            .zip(self.close.par_chunks_mut(words))
-            .zip(self.count.par_iter_mut())
-            .zip(
-                self.start
-                    .par_chunks_mut(cap)
-                    .zip(self.end.par_chunks_mut(cap)),
-            )
-            .zip(
-                self.parent
-                    .par_chunks_mut(cap)
-                    .zip(self.size.par_chunks_mut(cap)),
-            )
+            .zip(starts.par_chunks_mut(words))
+            .zip(close.par_chunks_mut(words))
+            .zip(count.par_iter_mut())
+            .zip(start.par_chunks_mut(cap).zip(end.par_chunks_mut(cap)))
+            .zip(parent.par_chunks_mut(cap).zip(size.par_chunks_mut(cap)))
             .enumerate()
             .for_each(
                 |(y, (((((valid, starts), close), count), (start, end)), (parent, size)))| {
@@ -538,7 +542,8 @@ impl Speckles {
             );
         // 2. Joins of rows y − 1 and y: the two halves of the map in parallel (each only
         //    touches the runs of its rows), then the rows where they meet.
-        let (start, end, close, count) = (&self.start, &self.end, &self.close, &self.count);
+        let (start, end, close, count): (&[u16], &[u16], &[u64], &[u32]) =
+            (start, end, close, count);
         let join = |parent: &mut [u32], size: &mut [u32], base: usize, y: usize| {
             let (a0, b0) = ((y - 1) * cap, y * cap);
             let (na, nb) = (count[y - 1] as usize, count[y] as usize);
@@ -562,18 +567,18 @@ impl Speckles {
         };
         let m = h / 2;
         {
-            let (p_top, p_bottom) = self.parent.split_at_mut(m * cap);
-            let (s_top, s_bottom) = self.size.split_at_mut(m * cap);
+            let (p_top, p_bottom) = parent.split_at_mut(m * cap);
+            let (s_top, s_bottom) = size.split_at_mut(m * cap);
             rayon::join(
                 || (1..m).for_each(|y| join(p_top, s_top, 0, y)),
                 || (m + 1..h).for_each(|y| join(p_bottom, s_bottom, m * cap, y)),
             );
         }
         if m >= 1 {
-            join(&mut self.parent, &mut self.size, 0, m);
+            join(parent, size, 0, m);
         }
         // 3. Clear the runs whose component is small (roots read only, so rows in parallel).
-        let (parent, size): (&[u32], &[u32]) = (&self.parent, &self.size);
+        let (parent, size): (&[u32], &[u32]) = (parent, size);
         let root = |mut r: u32| {
             while parent[r as usize] != r {
                 r = parent[r as usize];
@@ -1214,26 +1219,30 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
         }
         let tmp = &mut tmp[..w * h];
         // Horizontal: rows are padded by edge replication so every pixel has 9 taps.
-        tmp.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
-            let n = w + 8;
-            let mut d = Vec::with_capacity(n);
-            let mut g = Vec::with_capacity(n);
-            let (dr, gr) = (&dq[y * w..(y + 1) * w], &img[y * w..(y + 1) * w]);
-            d.extend(std::iter::repeat_n(dr[0], 4));
-            d.extend_from_slice(dr);
-            d.extend(std::iter::repeat_n(dr[w - 1], 4));
-            g.extend(std::iter::repeat_n(gr[0], 4));
-            g.extend_from_slice(gr);
-            g.extend(std::iter::repeat_n(gr[w - 1], 4));
-            // pairs[o − 1][j]: the weight between padded columns j and j + o.
-            let mut pairs = vec![0u32; 4 * n];
-            for (o, p) in (1..=4).zip(pairs.chunks_exact_mut(n)) {
-                pair_weights(&g[..n - o], &g[o..], sigma, &mut p[..n - o]);
-            }
-            let dt: [&[u32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
-            let wt = tap_weights(&centre, 0, |o, j| &pairs[(o - 1) * n + j..][..w]);
-            wm_row(dt, wt, orow);
-        });
+        // (Each task's row buffers are reused across its rows: the pair weights' tails, past
+        // what `pair_weights` writes, stay zero.)
+        let n = w + 8;
+        let fresh = || (Vec::new(), Vec::new(), vec![0u32; 4 * n]);
+        tmp.par_chunks_mut(w)
+            .enumerate()
+            .for_each_init(fresh, |(d, g, pairs), (y, orow)| {
+                d.clear();
+                g.clear();
+                let (dr, gr) = (&dq[y * w..(y + 1) * w], &img[y * w..(y + 1) * w]);
+                d.extend(std::iter::repeat_n(dr[0], 4));
+                d.extend_from_slice(dr);
+                d.extend(std::iter::repeat_n(dr[w - 1], 4));
+                g.extend(std::iter::repeat_n(gr[0], 4));
+                g.extend_from_slice(gr);
+                g.extend(std::iter::repeat_n(gr[w - 1], 4));
+                // pairs[o − 1][j]: the weight between padded columns j and j + o.
+                for (o, p) in (1..=4).zip(pairs.chunks_exact_mut(n)) {
+                    pair_weights(&g[..n - o], &g[o..], sigma, &mut p[..n - o]);
+                }
+                let dt: [&[u32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
+                let wt = tap_weights(&centre, 0, |o, j| &pairs[(o - 1) * n + j..][..w]);
+                wm_row(dt, wt, orow);
+            });
         // Vertical, on the horizontal result (rows clamped at the image edges). The weights
         // between padded rows j and j + o (row j standing for image row j − 4, clamped), for
         // o = 1 ..= 4: `vw[(o − 1) · (h + 8) · w + j · w ..]`.
