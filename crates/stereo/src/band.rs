@@ -281,8 +281,123 @@ fn cost_row(
     }
 }
 
+/// [`cost_row`] with AVX-512 (F, BW, VBMI, VPOPCNTDQ): a cell's 32 distances are four
+/// registers of XORs and vector popcounts, and their low bytes go into the cell, in reverse
+/// order, by three byte permutes (the compiler's narrowing of the loop took nine shuffles).
+/// Every window is read from the padded row; the band's part outside the image (the first
+/// `x + 1 − o` lanes are inside) is masked to `max_cost`. The same bytes as [`cost_row`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vbmi,avx512vpopcntdq")]
+fn cost_row_vbmi(
+    left: &[u64],
+    right: &[u64],
+    off: &[u16],
+    max_cost: u8,
+    padded: &mut Vec<u64>,
+    out: &mut [u8],
+) {
+    use std::arch::x86_64::*;
+    const { assert!(K == 32) };
+    let w = left.len();
+    assert!(right.len() == w && off.len() == w && out.len() == w * K);
+    padded.clear();
+    padded.resize(K, 0);
+    padded.extend_from_slice(right);
+    // Byte j of the first permute's result: the distance of band index j, i.e. of window
+    // slot 31 − j — qword 7 − j of the fourth register (slots 24..32, first operand) for
+    // j < 8, qword 15 − j of the third (second operand) for j < 16; the second permute the
+    // same from the second and first registers; the third puts the two halves together.
+    static PICK: [u8; 64] = {
+        let mut t = [0u8; 64];
+        let mut j = 0;
+        while j < 16 {
+            t[j] = if j < 8 {
+                8 * (7 - j) as u8
+            } else {
+                64 + 8 * (15 - j) as u8
+            };
+            j += 1;
+        }
+        t
+    };
+    static JOIN: [u8; 64] = {
+        let mut t = [0u8; 64];
+        let mut j = 0;
+        while j < 32 {
+            t[j] = if j < 16 { j as u8 } else { 64 + (j - 16) as u8 };
+            j += 1;
+        }
+        t
+    };
+    // SAFETY: window loads of 32 u64 at x + 1 − o .. + K of `padded` (K + w long), with
+    // 1 <= x + 1 − o <= x + 1 <= w; the cell's 32-byte store at x · K of `out` (w · K long);
+    // the 64-byte tables; the features are enabled here and checked by the caller.
+    unsafe {
+        let (pick, join) = (
+            _mm512_loadu_si512(PICK.as_ptr() as *const _),
+            _mm512_loadu_si512(JOIN.as_ptr() as *const _),
+        );
+        let outside = _mm256_set1_epi8(max_cost as i8);
+        for x in 0..w {
+            let o = *off.get_unchecked(x) as usize;
+            let cell = out.as_mut_ptr().add(x * K) as *mut __m256i;
+            if x < o {
+                _mm256_storeu_si256(cell, outside);
+                continue;
+            }
+            let at = padded.as_ptr().add(x + 1 - o);
+            let l = _mm512_set1_epi64(*left.get_unchecked(x) as i64);
+            let d = |i: usize| {
+                _mm512_popcnt_epi64(_mm512_xor_si512(
+                    l,
+                    _mm512_loadu_si512(at.add(8 * i) as *const _),
+                ))
+            };
+            let hi = _mm512_permutex2var_epi8(d(3), pick, d(2));
+            let lo = _mm512_permutex2var_epi8(d(1), pick, d(0));
+            let c = _mm512_castsi512_si256(_mm512_permutex2var_epi8(hi, join, lo));
+            let valid = x + 1 - o;
+            let c = if valid < K {
+                _mm256_mask_blend_epi8((1u32 << valid) - 1, outside, c)
+            } else {
+                c
+            };
+            _mm256_storeu_si256(cell, c);
+        }
+    }
+}
+
+/// Whether [`cost_row_vbmi`] runs here.
+fn has_cost_vbmi() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        has!("avx512f")
+            && has!("avx512bw")
+            && has!("avx512vl")
+            && has!("avx512vbmi")
+            && has!("avx512vpopcntdq")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// The band cost volume `[y][x][K]`, rows in parallel.
 pub fn cost_volume_into(
+    left: &[u64],
+    right: &[u64],
+    off: &[u16],
+    w: usize,
+    max_cost: u8,
+    out: &mut Vec<u8>,
+) {
+    cost_volume_with(has_cost_vbmi(), left, right, off, w, max_cost, out)
+}
+
+/// [`cost_volume_into`] with [`cost_row_vbmi`] where `vbmi` (the CPU must have it), else
+/// [`cost_row`].
+fn cost_volume_with(
+    vbmi: bool,
     left: &[u64],
     right: &[u64],
     off: &[u16],
@@ -295,6 +410,13 @@ pub fn cost_volume_into(
         .zip(left.par_chunks(w).zip(right.par_chunks(w)))
         .zip(off.par_chunks(w))
         .for_each_init(Vec::new, |padded, ((o, (l, r)), off)| {
+            #[cfg(target_arch = "x86_64")]
+            if vbmi {
+                // SAFETY: only where the CPU has the kernel's features (`has_cost_vbmi`).
+                unsafe { cost_row_vbmi(l, r, off, max_cost, padded, o) };
+                return;
+            }
+            let _ = vbmi;
             cost_row(l, r, off, max_cost, padded, o)
         });
 }
@@ -2233,20 +2355,26 @@ mod tests {
         let left: Vec<u64> = (0..w * h).map(|_| word(&mut seed)).collect();
         let right: Vec<u64> = (0..w * h).map(|_| word(&mut seed)).collect();
         let off: Vec<u16> = (0..w * h).map(|_| (lcg(&mut seed) % 40) as u16).collect();
-        let mut out = Vec::new();
-        cost_volume_into(&left, &right, &off, w, max_cost, &mut out);
-        assert_eq!(out.len(), w * h * K);
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                for k in 0..K {
-                    let d = off[i] as usize + k;
-                    let want = if d <= x {
-                        (left[i] ^ right[y * w + x - d]).count_ones() as u8
-                    } else {
-                        max_cost
-                    };
-                    assert_eq!(out[i * K + k], want, "x {x} y {y} k {k}");
+        // Every kernel the CPU runs: the portable one, and AVX-512 VBMI where it has that.
+        for vbmi in [false, true] {
+            if vbmi && !has_cost_vbmi() {
+                continue;
+            }
+            let mut out = Vec::new();
+            cost_volume_with(vbmi, &left, &right, &off, w, max_cost, &mut out);
+            assert_eq!(out.len(), w * h * K);
+            for y in 0..h {
+                for x in 0..w {
+                    let i = y * w + x;
+                    for k in 0..K {
+                        let d = off[i] as usize + k;
+                        let want = if d <= x {
+                            (left[i] ^ right[y * w + x - d]).count_ones() as u8
+                        } else {
+                            max_cost
+                        };
+                        assert_eq!(out[i * K + k], want, "x {x} y {y} k {k} vbmi {vbmi}");
+                    }
                 }
             }
         }
