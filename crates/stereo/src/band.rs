@@ -2298,15 +2298,26 @@ fn fill_from_trusted(
             let (y1, ty) = ((y0 + 1).min(ch - 1), fy - y0 as f32);
             let cy = (y / 2).min(ch - 1);
             let trow = &trusted[cy * cw..(cy + 1) * cw];
-            for (x, d) in row.iter_mut().enumerate() {
-                if !d.is_nan() || occ[x] || !trow[(x / 2).min(cw - 1)] {
-                    continue;
+            // The pixels to fill, 64 at a time: flagged branch-free (a branch per pixel was
+            // mispredicted at the scattered holes), packed into bits, visited bit by bit.
+            let mut flags = [0u8; 64];
+            for (k, chunk) in row.chunks_mut(64).enumerate() {
+                let x0 = 64 * k;
+                for (i, (f, &d)) in flags.iter_mut().zip(chunk.iter()).enumerate() {
+                    let x = x0 + i;
+                    *f = (d.is_nan() & !occ[x] & trow[(x / 2).min(cw - 1)]) as u8;
                 }
-                let (x0, x1, tx) = cols[x];
-                let (x0, x1) = (x0 as usize, x1 as usize);
-                let top = coarse[y0 * cw + x0] * (1.0 - tx) + coarse[y0 * cw + x1] * tx;
-                let bot = coarse[y1 * cw + x0] * (1.0 - tx) + coarse[y1 * cw + x1] * tx;
-                *d = 2.0 * (top * (1.0 - ty) + bot * ty);
+                flags[chunk.len()..].fill(0);
+                let mut bits = crate::post::pack_bits(&flags);
+                while bits != 0 {
+                    let i = bits.trailing_zeros() as usize;
+                    bits &= bits - 1;
+                    let (c0, c1, tx) = cols[x0 + i];
+                    let (c0, c1) = (c0 as usize, c1 as usize);
+                    let top = coarse[y0 * cw + c0] * (1.0 - tx) + coarse[y0 * cw + c1] * tx;
+                    let bot = coarse[y1 * cw + c0] * (1.0 - tx) + coarse[y1 * cw + c1] * tx;
+                    chunk[i] = 2.0 * (top * (1.0 - ty) + bot * ty);
+                }
             }
         });
 }

@@ -654,7 +654,7 @@ fn row_masks(
 /// 64 flags (0 or 1) as the bits of a u64, flag i at bit i: eight at a time by a multiply
 /// (byte i of x times 0x0102040810204080 lands on bit 56 + i, with no carries).
 #[inline(always)]
-fn pack_bits(f: &[u8; 64]) -> u64 {
+pub(crate) fn pack_bits(f: &[u8; 64]) -> u64 {
     let mut bits = 0u64;
     for (j, c) in f.chunks_exact(8).enumerate() {
         let x = u64::from_le_bytes(c.try_into().expect("8 bytes"));
