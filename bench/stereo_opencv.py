@@ -50,7 +50,11 @@ def sgbm(n):
 
 
 def timed(m, l, r, runs):
-    m.compute(l, r)
+    # Warm-up: OpenCV's worker threads need several calls to settle (measured here at
+    # 640x368, two threads: the median of 5 runs after one warm-up call was 13.7 ms, of 30
+    # runs 9.8 ms), so that a short bench would have understated the peer.
+    for _ in range(10):
+        m.compute(l, r)
     t = []
     for _ in range(runs):
         t0 = time.perf_counter()
