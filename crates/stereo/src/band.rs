@@ -983,7 +983,7 @@ pub struct PassInput<'a> {
 #[derive(Clone)]
 pub struct PassState {
     forward: bool,
-    kernel: PassKernel,
+    kernel: Kernel,
     next: usize,
     lut: [u8; 256],
     /// The previous row's and this row's vertical and diagonal states.
@@ -1009,10 +1009,10 @@ impl PassState {
     /// A pass over `w` columns, top to bottom and left to right when `forward`, else the
     /// mirror image.
     pub fn new(w: usize, pen: Penalties, forward: bool) -> Self {
-        Self::with_kernels(w, pen, forward, PassKernel::detect())
+        Self::with_kernels(w, pen, forward, Kernel::detect())
     }
 
-    fn with_kernels(w: usize, pen: Penalties, forward: bool, kernel: PassKernel) -> Self {
+    fn with_kernels(w: usize, pen: Penalties, forward: bool, kernel: Kernel) -> Self {
         let empty = fresh_state();
         let paths = Paths {
             v: empty,
@@ -1059,51 +1059,6 @@ impl PassState {
     }
 }
 
-/// The pass's row kernels: portable code, AVX2 ([`row_avx2`]), or AVX2 with the sums in
-/// AVX-512 registers ([`row_avx512`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum PassKernel {
-    Portable,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
-
-impl PassKernel {
-    /// The widest kernel this CPU runs.
-    fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::is_x86_feature_detected as has;
-            if has!("avx2") && has!("avx512f") && has!("avx512bw") {
-                return PassKernel::Avx512;
-            }
-            if has!("avx2") {
-                return PassKernel::Avx2;
-            }
-        }
-        PassKernel::Portable
-    }
-
-    /// Every kernel this CPU runs (the tests hold them equal).
-    #[cfg(test)]
-    fn available() -> Vec<Self> {
-        #[allow(unused_mut)]
-        let mut v = vec![PassKernel::Portable];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                v.push(PassKernel::Avx2);
-            }
-            if PassKernel::detect() == PassKernel::Avx512 {
-                v.push(PassKernel::Avx512);
-            }
-        }
-        v
-    }
-}
-
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
 fn pass_row(st: &mut PassState, input: &PassInput, p2: &P2Maps, out: &mut [u16]) {
     pass_row_body(st, input, p2, out)
@@ -1121,7 +1076,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
     } = *input;
     let Dims { w, h, .. } = dims;
     let (forward, kernel, ys) = (st.forward, st.kernel, st.next);
-    let avx2 = kernel != PassKernel::Portable;
+    let avx2 = kernel != Kernel::Portable;
     st.next += 1;
     let p1 = pen.p1 as u8;
     let lut = st.lut;
@@ -1164,7 +1119,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
                 }
             };
         }
-        let row = if kernel == PassKernel::Avx512 {
+        let row = if kernel == Kernel::Avx512 {
             pick!(row_avx512)
         } else {
             pick!(row_avx2)
@@ -2069,10 +2024,12 @@ impl RightWindow512 {
     }
 }
 
-/// The WTA's kernels: the band as 32 u16 lanes in one AVX-512 register, in two AVX2
-/// registers, or portable code.
+/// The SIMD level of the pass rows and the WTA: portable code; AVX2 ([`row_avx2`], the WTA's
+/// band as 32 u16 lanes in two registers); or AVX-512 F/BW/VL on top of AVX2
+/// ([`row_avx512`] with its sums in AVX-512 registers, [`wta_row_avx512`] with the band in
+/// one register).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum WtaKernel {
+enum Kernel {
     Portable,
     #[cfg(target_arch = "x86_64")]
     Avx2,
@@ -2080,34 +2037,34 @@ enum WtaKernel {
     Avx512,
 }
 
-impl WtaKernel {
+impl Kernel {
     /// The widest kernel this CPU runs.
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::is_x86_feature_detected as has;
-            if has!("avx512f") && has!("avx512bw") && has!("avx512vl") {
-                return WtaKernel::Avx512;
+            if has!("avx2") && has!("avx512f") && has!("avx512bw") && has!("avx512vl") {
+                return Kernel::Avx512;
             }
             if has!("avx2") {
-                return WtaKernel::Avx2;
+                return Kernel::Avx2;
             }
         }
-        WtaKernel::Portable
+        Kernel::Portable
     }
 
     /// Every kernel this CPU runs (the tests hold them equal).
     #[cfg(test)]
     fn available() -> Vec<Self> {
         #[allow(unused_mut)]
-        let mut v = vec![WtaKernel::Portable];
+        let mut v = vec![Kernel::Portable];
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx2") {
-                v.push(WtaKernel::Avx2);
+                v.push(Kernel::Avx2);
             }
-            if WtaKernel::detect() == WtaKernel::Avx512 {
-                v.push(WtaKernel::Avx512);
+            if Kernel::detect() == Kernel::Avx512 {
+                v.push(Kernel::Avx512);
             }
         }
         v
@@ -2127,14 +2084,14 @@ fn wta_row(
     rrow: &mut [f32],
     mrow: &mut [f32],
 ) {
-    let kernel = WtaKernel::detect();
+    let kernel = Kernel::detect();
     wta_row_with(kernel, f, b, off, d_count, uniqueness, lrow, rrow, mrow)
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn wta_row_with(
-    kernel: WtaKernel,
+    kernel: Kernel,
     f: &[u16],
     b: &[u16],
     off: &[u16],
@@ -2145,7 +2102,7 @@ fn wta_row_with(
     mrow: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if kernel == WtaKernel::Avx512 {
+    if kernel == Kernel::Avx512 {
         // SAFETY: only with AVX-512 F/BW/VL, which the CPU reports.
         unsafe { wta_row_avx512(f, b, off, d_count, uniqueness, lrow, rrow, mrow) };
         return;
@@ -2183,16 +2140,16 @@ fn wta_row_with(
         let at = x + 1 - o;
         let (best, bk, second) = match kernel {
             #[cfg(target_arch = "x86_64")]
-            WtaKernel::Avx512 => unreachable!("wta_row_avx512 does the whole row (above)"),
+            Kernel::Avx512 => unreachable!("wta_row_avx512 does the whole row (above)"),
             // SAFETY (all three calls): only with AVX2, which the CPU reports.
             #[cfg(target_arch = "x86_64")]
-            WtaKernel::Avx2 => unsafe {
+            Kernel::Avx2 => unsafe {
                 let r = wta_pixel_avx2(fo, bo, valid, &mut s);
                 win.place(at, &mut best_r, &mut d_r);
                 win.update(&s, o);
                 r
             },
-            WtaKernel::Portable => {
+            Kernel::Portable => {
                 let r = wta_pixel(fo, bo, valid, &mut s);
                 right_window(&s, o, &mut best_r[at..at + K], &mut d_r[at..at + K]);
                 r
@@ -2219,8 +2176,8 @@ fn wta_row_with(
     // SAFETY (both): only with the instructions the CPU reports.
     #[cfg(target_arch = "x86_64")]
     match kernel {
-        WtaKernel::Avx2 => unsafe { win.flush(&mut best_r, &mut d_r) },
-        WtaKernel::Avx512 | WtaKernel::Portable => {}
+        Kernel::Avx2 => unsafe { win.flush(&mut best_r, &mut d_r) },
+        Kernel::Avx512 | Kernel::Portable => {}
     }
     for (r, &d) in rrow.iter_mut().zip(&d_r[K..]) {
         *r = if d == u16::MAX { NONE } else { d as f32 };
@@ -2465,7 +2422,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn simd_wta_pixels_equal_the_portable_one() {
-        let kernels = WtaKernel::available();
+        let kernels = Kernel::available();
         if kernels.len() == 1 {
             eprintln!("skipped: this CPU has neither AVX2 nor AVX-512");
             return;
@@ -2488,10 +2445,10 @@ mod tests {
                 // SAFETY: each kernel is one the CPU reports.
                 let rb = unsafe {
                     match k {
-                        WtaKernel::Avx2 => wta_pixel_avx2(&f, &g, valid, &mut sb),
+                        Kernel::Avx2 => wta_pixel_avx2(&f, &g, valid, &mut sb),
                         // (Whole rows only: `simd_wta_rows_equal_the_portable_ones`.)
-                        WtaKernel::Avx512 => continue,
-                        WtaKernel::Portable => unreachable!(),
+                        Kernel::Avx512 => continue,
+                        Kernel::Portable => unreachable!(),
                     }
                 };
                 assert_eq!((ra, sa), (rb, sb), "{k:?}, valid {valid}");
@@ -2547,8 +2504,8 @@ mod tests {
                 }
                 a
             };
-            let a = run(PassKernel::Portable);
-            for kernel in PassKernel::available() {
+            let a = run(Kernel::Portable);
+            for kernel in Kernel::available() {
                 assert_eq!(a, run(kernel), "{kernel:?}");
             }
             let mut b = vec![0u16; w * h * K];
@@ -2643,7 +2600,7 @@ mod tests {
                 }
             }
             let p2 = P2Maps::of(&input);
-            for kernel in PassKernel::available() {
+            for kernel in Kernel::available() {
                 let mut got = vec![0u16; w * h * K];
                 let mut st = PassState::with_kernels(w, pen, forward, kernel);
                 for _ in 0..h {
@@ -2679,7 +2636,7 @@ mod tests {
                 })
                 .collect();
             let mut outs = Vec::new();
-            for kernel in WtaKernel::available() {
+            for kernel in Kernel::available() {
                 let (mut l, mut r, mut m) = (vec![0.0; w], vec![0.0; w], vec![0.0; w]);
                 wta_row_with(kernel, &f, &b, &off, 92, uniqueness, &mut l, &mut r, &mut m);
                 outs.push([l, r, m].map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()));
