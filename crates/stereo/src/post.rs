@@ -468,7 +468,7 @@ pub fn remove_speckles(disp: &mut [f32], w: usize, h: usize, max_size: usize, ma
     if max_size == 0 || w == 0 || h == 0 {
         return;
     }
-    assert!(disp.len() == w * h && w < u16::MAX as usize && w * h < u32::MAX as usize);
+    assert!(disp.len() == w * h && w * h < u32::MAX as usize);
     // Kept per thread: fresh memory would be page-faulted in every call.
     thread_local! {
         static SPECKLES: std::cell::RefCell<Speckles> = std::cell::RefCell::default();
@@ -485,8 +485,8 @@ struct Speckles {
     starts: Vec<u64>,
     close: Vec<u64>,
     count: Vec<u32>,
-    start: Vec<u16>,
-    end: Vec<u16>,
+    start: Vec<u32>,
+    end: Vec<u32>,
     parent: Vec<u32>,
     size: Vec<u32>,
 }
@@ -536,13 +536,13 @@ impl Speckles {
                     *count = n as u32;
                     for i in 0..n {
                         parent[i] = (y * cap + i) as u32;
-                        size[i] = (end[i] - start[i]) as u32;
+                        size[i] = end[i] - start[i];
                     }
                 },
             );
         // 2. Joins of rows y − 1 and y: the two halves of the map in parallel (each only
         //    touches the runs of its rows), then the rows where they meet.
-        let (start, end, close, count): (&[u16], &[u16], &[u64], &[u32]) =
+        let (start, end, close, count): (&[u32], &[u32], &[u64], &[u32]) =
             (start, end, close, count);
         let join = |parent: &mut [u32], size: &mut [u32], base: usize, y: usize| {
             let (a0, b0) = ((y - 1) * cap, y * cap);
@@ -666,7 +666,7 @@ pub(crate) fn pack_bits(f: &[u8; 64]) -> u64 {
 /// The runs of a row from its masks: run i covers `start[i] .. end[i]`; returns their count.
 /// A run starts at a start bit and ends before the next start or the next pixel without an
 /// estimate (the bits past the row's end count as such).
-fn list_runs(valid: &[u64], starts: &[u64], start: &mut [u16], end: &mut [u16]) -> usize {
+fn list_runs(valid: &[u64], starts: &[u64], start: &mut [u32], end: &mut [u32]) -> usize {
     let words = valid.len();
     // Stops: where a run cannot continue. Ends: the last pixel of a run, where the next one
     // is a stop.
@@ -681,13 +681,13 @@ fn list_runs(valid: &[u64], starts: &[u64], start: &mut [u16], end: &mut [u16]) 
     for k in 0..words {
         let mut s = starts[k];
         while s != 0 {
-            start[n] = (64 * k + s.trailing_zeros() as usize) as u16;
+            start[n] = (64 * k + s.trailing_zeros() as usize) as u32;
             n += 1;
             s &= s - 1;
         }
         let mut e = valid[k] & (stop(k) >> 1 | stop(k + 1) << 63);
         while e != 0 {
-            end[m] = (64 * k + e.trailing_zeros() as usize + 1) as u16;
+            end[m] = (64 * k + e.trailing_zeros() as usize + 1) as u32;
             m += 1;
             e &= e - 1;
         }
