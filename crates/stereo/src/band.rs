@@ -234,10 +234,10 @@ fn band_start(centre: f32, top: i32) -> i32 {
 }
 
 /// Band costs of one row: `out[x * K + k] = popcount(left[x] ^ right[x − o(x) − k])`,
-/// `max_cost` where that falls outside the image. `padded`: scratch, for the right row with
-/// K entries in front, so that a band cut by the image's left edge is read as a whole window
-/// too and its outside part replaced in vector lanes (a scalar loop there took 45 % of the
-/// row: up to 63 of 640 columns).
+/// `max_cost` where that falls outside the image. `padded`: the right row with K entries in
+/// front (made by [`cost_volume_with`]), so that a band cut by the image's left edge is read as
+/// a whole window too and its outside part replaced in vector lanes (a scalar loop there took
+/// 45 % of the row: up to 63 of 640 columns).
 // With AVX-512's vector popcount (VPOPCNTQ), eight costs an instruction.
 #[multiversion(targets(
     "x86_64+avx512f+avx512vl+avx512bw+avx512vpopcntdq+popcnt",
@@ -245,17 +245,8 @@ fn band_start(centre: f32, top: i32) -> i32 {
     "x86_64+sse4.2+popcnt",
     "aarch64+neon"
 ))]
-fn cost_row(
-    left: &[u64],
-    right: &[u64],
-    off: &[u16],
-    max_cost: u8,
-    padded: &mut Vec<u64>,
-    out: &mut [u8],
-) {
-    padded.clear();
-    padded.resize(K, 0);
-    padded.extend_from_slice(right);
+fn cost_row(left: &[u64], padded: &[u64], off: &[u16], max_cost: u8, out: &mut [u8]) {
+    let right = &padded[K..];
     for (x, (cell, &o)) in out.chunks_exact_mut(K).zip(off).enumerate() {
         let l = left[x];
         let o = o as usize;
@@ -288,21 +279,11 @@ fn cost_row(
 /// `x + 1 − o` lanes are inside) is masked to `max_cost`. The same bytes as [`cost_row`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vbmi,avx512vpopcntdq")]
-fn cost_row_vbmi(
-    left: &[u64],
-    right: &[u64],
-    off: &[u16],
-    max_cost: u8,
-    padded: &mut Vec<u64>,
-    out: &mut [u8],
-) {
+fn cost_row_vbmi(left: &[u64], padded: &[u64], off: &[u16], max_cost: u8, out: &mut [u8]) {
     use std::arch::x86_64::*;
     const { assert!(K == 32) };
     let w = left.len();
-    assert!(right.len() == w && off.len() == w && out.len() == w * K);
-    padded.clear();
-    padded.resize(K, 0);
-    padded.extend_from_slice(right);
+    assert!(padded.len() == K + w && off.len() == w && out.len() == w * K);
     // Byte j of the first permute's result: the distance of band index j, i.e. of window
     // slot 31 − j — qword 7 − j of the fourth register (slots 24..32, first operand) for
     // j < 8, qword 15 − j of the third (second operand) for j < 16; the second permute the
@@ -410,14 +391,18 @@ fn cost_volume_with(
         .zip(left.par_chunks(w).zip(right.par_chunks(w)))
         .zip(off.par_chunks(w))
         .for_each_init(Vec::new, |padded, ((o, (l, r)), off)| {
+            // The right row with K entries in front (see `cost_row`).
+            padded.clear();
+            padded.resize(K, 0);
+            padded.extend_from_slice(r);
             #[cfg(target_arch = "x86_64")]
             if vbmi {
                 // SAFETY: only where the CPU has the kernel's features (`has_cost_vbmi`).
-                unsafe { cost_row_vbmi(l, r, off, max_cost, padded, o) };
+                unsafe { cost_row_vbmi(l, padded, off, max_cost, o) };
                 return;
             }
             let _ = vbmi;
-            cost_row(l, r, off, max_cost, padded, o)
+            cost_row(l, padded, off, max_cost, o)
         });
 }
 
@@ -2506,7 +2491,9 @@ mod tests {
             };
             let a = run(Kernel::Portable);
             for kernel in Kernel::available() {
-                assert_eq!(a, run(kernel), "{kernel:?}");
+                if kernel != Kernel::Portable {
+                    assert_eq!(a, run(kernel), "{kernel:?}");
+                }
             }
             let mut b = vec![0u16; w * h * K];
             pass(&input, forward, &mut b);
