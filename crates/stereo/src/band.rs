@@ -21,17 +21,20 @@ use rayon::prelude::*;
 
 /// Disparities per band.
 pub const K: usize = 32;
-/// Bytes of one path state, `[BIG; MID] L[0..K] [BIG; ..] min L`: one cache line
+/// Bytes of one path state, `[BIG; MID] L[0..K] [BIG; ..] [min L; 4]`: one cache line
 /// ([`State`]).
 const STATE: usize = 64;
 /// Index of `L[0]` in a state. A window of the state shifted by `s` (band indices s − 1 ..
-/// s + K) lies in its bytes 1 .. 63 for |s| <= [`NEAR`]; larger shifts (rare: depth edges)
+/// s + K) lies in its bytes 4 .. 60 for |s| <= [`NEAR`]; larger shifts (rare: depth edges)
 /// are read from a padded copy.
 const MID: usize = 16;
 /// Largest band shift read straight from a state.
-const NEAR: i32 = (MID - 2) as i32;
-/// Index of `min_k L[k]` in a state (beyond every window read from it).
-const MINB: usize = STATE - 1;
+const NEAR: i32 = (MID - 5) as i32;
+/// Index of `min_k L[k]` in a state, four times over (beyond every window read from it): the
+/// row kernels read it as one dword, whose broadcast is a plain load (a byte's broadcast
+/// needs a shuffle too, and its scalar load and moves cost four instructions a step).
+const MIN4: usize = STATE - 4;
+const _: () = assert!(MID as i32 + NEAR + K as i32 + 1 <= MIN4 as i32 && MID as i32 - NEAR - 1 >= 0);
 /// Bytes of a pixel's [`Paths`], and the offsets of its diagonal states.
 const PATHS: usize = std::mem::size_of::<Paths>();
 const A: usize = std::mem::offset_of!(Paths, a);
@@ -560,10 +563,11 @@ macro_rules! row_kernel {
     unsafe {
         let big = _mm256_set1_epi8(-1);
         let p1v = _mm256_set1_epi8(p1 as i8);
-        let hmin = |v: __m256i| -> u8 {
+        // The minimum of `v` in each of the low four bytes (the rest: what is left).
+        let hmin4 = |v: __m256i| -> __m128i {
             let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
             let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
-            _mm_extract_epi16::<0>(_mm_minpos_epu16(_mm_cvtepu8_epi16(r))) as u8
+            _mm_broadcastb_epi8(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)))
         };
         // The step from the three windows of the previous state (band index k − 1, k, k + 1)
         // with cost `c`, the previous minimum `mq` and P2 `p2` (both in every lane).
@@ -581,6 +585,8 @@ macro_rules! row_kernel {
             _mm256_broadcastb_epi8(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)))
         };
         let splat = |b: *const u8| _mm256_set1_epi8(*b as i8);
+        // A state's minimum (four equal bytes at `m`) in every lane.
+        let splat4 = |m: *const u8| _mm256_set1_epi32((m as *const i32).read_unaligned());
         // The window of state `q` seen from a pixel whose band starts `s` above q's (band
         // indices s − 1 ..= s + K): in the state itself, or for larger shifts in `big_row`
         // (no overlap) or a copy in `far`, which the next window may overwrite.
@@ -607,10 +613,10 @@ macro_rules! row_kernel {
                 let lo = _mm256_loadu_si256(pp as *const __m256i);
                 let mid = _mm256_loadu_si256(pp.add(1) as *const __m256i);
                 let hi = _mm256_loadu_si256(pp.add(2) as *const __m256i);
-                core(c, lo, mid, hi, splat(mq), splat(p2))
+                core(c, lo, mid, hi, splat4(mq), splat(p2))
             };
             _mm256_storeu_si256(out.add(MID) as *mut __m256i, v);
-            *out.add(MINB) = hmin(v);
+            _mm_storeu_si32(out.add(MIN4), hmin4(v));
             v
         };
         // shifted(v, t)[k] = v[k + t], BIG outside 0..K.
@@ -666,12 +672,12 @@ macro_rules! row_kernel {
                 let q = prev.as_ptr().add(x) as *const u8;
                 let shift = |i: u32| ((sh >> (8 * i)) as u8 as i8) as isize;
                 let at = |q: *const u8, i: u32| q.offset(MID as isize - 1 + shift(i));
-                let vv = step(c, at(q, 0), q.add(MINB), pv2, ov);
+                let vv = step(c, at(q, 0), q.add(MIN4), pv2, ov);
                 if DIAG {
                     let qa = q.sub(PATHS).add(A);
                     let qb = q.add(PATHS).add(B);
-                    let va = step(c, at(qa, 1), qa.add(MINB), pa2, oa);
-                    let vb = step(c, at(qb, 2), qb.add(MINB), pb2, ob);
+                    let va = step(c, at(qa, 1), qa.add(MIN4), pa2, oa);
+                    let vb = step(c, at(qb, 2), qb.add(MIN4), pb2, ob);
                     (vv, va, vb)
                 } else {
                     (vv, zero, zero)
@@ -681,7 +687,7 @@ macro_rules! row_kernel {
                 // minimum 0: the step is the cost itself, whatever P2).
                 let q = prev.get_unchecked(x).v.as_ptr();
                 let s = ox - *op.get_unchecked(x) as i32;
-                let vv = step(c, window_at(q, s), q.add(MINB), pv2, ov);
+                let vv = step(c, window_at(q, s), q.add(MIN4), pv2, ov);
                 if DIAG {
                     let (q, s) = if x == 0 {
                         (empty.as_ptr(), 0)
@@ -689,14 +695,14 @@ macro_rules! row_kernel {
                         let q = prev.get_unchecked(x - 1).a.as_ptr();
                         (q, ox - *op.get_unchecked(x - 1) as i32)
                     };
-                    let va = step(c, window_at(q, s), q.add(MINB), pa2, oa);
+                    let va = step(c, window_at(q, s), q.add(MIN4), pa2, oa);
                     let (q, s) = if x + 1 == w {
                         (empty.as_ptr(), 0)
                     } else {
                         let q = prev.get_unchecked(x + 1).b.as_ptr();
                         (q, ox - *op.get_unchecked(x + 1) as i32)
                     };
-                    let vb = step(c, window_at(q, s), q.add(MINB), pb2, ob);
+                    let vb = step(c, window_at(q, s), q.add(MIN4), pb2, ob);
                     (vv, va, vb)
                 } else {
                     (vv, zero, zero)
@@ -823,7 +829,7 @@ fn pack_shifts<const DIAG: bool>(o: &[u16], op: &[u16], out: &mut [u32]) {
 fn fresh_state() -> State {
     let mut s = State([BIG; STATE]);
     s[MID..MID + K].fill(0);
-    s[MINB] = 0;
+    s[MIN4..].fill(0);
     s
 }
 
@@ -1133,7 +1139,7 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
                 for st in [&mut p.v, &mut p.a, &mut p.b] {
                     // (The diagonal states are written without `diagonals` too: unused.)
                     st[MID..MID + K].copy_from_slice(&crow[x]);
-                    st[MINB] = m;
+                    st[MIN4..].fill(m);
                 }
             }
         } else {
@@ -1142,8 +1148,8 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
                 let ox = o[x] as i32;
                 let q = &prev[x].v;
                 let shift = ox - op[x] as i32;
-                let m = step(c, q, shift, q[MINB], p1, p2_of(g[x], gp[x]), &mut cur[x].v);
-                cur[x].v[MINB] = m;
+                let m = step(c, q, shift, q[MIN4], p1, p2_of(g[x], gp[x]), &mut cur[x].v);
+                cur[x].v[MIN4..].fill(m);
                 if !diagonals {
                     continue;
                 }
@@ -1153,16 +1159,16 @@ fn pass_row_body(st: &mut PassState, input: &PassInput, maps: &P2Maps, out: &mut
                     (&prev[x - 1].a, ox - op[x - 1] as i32)
                 };
                 let p2 = p2_of(g[x], gp[x.saturating_sub(1)]);
-                let m = step(c, q, shift, q[MINB], p1, p2, &mut cur[x].a);
-                cur[x].a[MINB] = m;
+                let m = step(c, q, shift, q[MIN4], p1, p2, &mut cur[x].a);
+                cur[x].a[MIN4..].fill(m);
                 let (q, shift) = if x + 1 == w {
                     (&empty, 0)
                 } else {
                     (&prev[x + 1].b, ox - op[x + 1] as i32)
                 };
                 let p2 = p2_of(g[x], gp[(x + 1).min(w - 1)]);
-                let m = step(c, q, shift, q[MINB], p1, p2, &mut cur[x].b);
-                cur[x].b[MINB] = m;
+                let m = step(c, q, shift, q[MIN4], p1, p2, &mut cur[x].b);
+                cur[x].b[MIN4..].fill(m);
             }
         }
         // Horizontal, in scan order, with the four paths summed as each pixel completes.
@@ -2399,7 +2405,7 @@ mod tests {
         assert!(
             out[..MID]
                 .iter()
-                .chain(&out[MID + K..MINB])
+                .chain(&out[MID + K..MIN4])
                 .all(|&v| v == BIG)
         );
     }
