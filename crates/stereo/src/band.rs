@@ -34,7 +34,8 @@ const NEAR: i32 = (MID - 5) as i32;
 /// row kernels read it as one dword, whose broadcast is a plain load (a byte's broadcast
 /// needs a shuffle too, and its scalar load and moves cost four instructions a step).
 const MIN4: usize = STATE - 4;
-const _: () = assert!(MID as i32 + NEAR + K as i32 + 1 <= MIN4 as i32 && MID as i32 - NEAR - 1 >= 0);
+const _: () =
+    assert!(MID as i32 + NEAR + K as i32 + 1 <= MIN4 as i32 && MID as i32 - NEAR - 1 >= 0);
 /// Bytes of a pixel's [`Paths`], and the offsets of its diagonal states.
 const PATHS: usize = std::mem::size_of::<Paths>();
 const A: usize = std::mem::offset_of!(Paths, a);
@@ -2218,6 +2219,37 @@ pub fn fill_from_coarse(
     });
 }
 
+/// `flags[i]` = 1 where pixel `x0 + i` of a row (`d`, `occ`: its part from `x0`, at most 64
+/// pixels) is a hole that is not occluded and whose coarse pixel is trusted (`trow`, a
+/// coarse row; an odd last column takes the last coarse one); 0 after the part's end.
+/// In vector lanes: the full-size flags, and the coarse ones repeated in pairs, are each one
+/// loop (the portable build's single loop with the coarse lookup in it ran scalar).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn fill_flags(d: &[f32], occ: &[bool], trow: &[bool], x0: usize, flags: &mut [u8; 64]) {
+    let n = d.len();
+    assert!(n <= 64 && occ.len() == n && x0 % 2 == 0);
+    let cw = trow.len();
+    let mut t = [0u8; 64];
+    // The coarse flags of x0 .. x0 + n, two pixels each.
+    let c0 = x0 / 2;
+    let pairs = n.div_ceil(2).min(cw.saturating_sub(c0));
+    for (p, &v) in t.chunks_exact_mut(2).zip(&trow[c0..c0 + pairs]) {
+        p.fill(v as u8);
+    }
+    // Past the last coarse column (an odd width's last pixel): the last coarse column.
+    let last = trow[cw - 1] as u8;
+    t[2 * pairs..n.max(2 * pairs)].fill(last);
+    for (((f, &d), &o), &t) in flags.iter_mut().zip(d).zip(occ).zip(&t) {
+        *f = (d.is_nan() & !o) as u8 & t;
+    }
+    flags[n..].fill(0);
+}
+
 /// [`fill_from_coarse`]'s holes, given which coarse pixels are trusted.
 fn fill_from_trusted(
     disp: &mut [f32],
@@ -2251,11 +2283,7 @@ fn fill_from_trusted(
             let mut flags = [0u8; 64];
             for (k, chunk) in row.chunks_mut(64).enumerate() {
                 let x0 = 64 * k;
-                for (i, (f, &d)) in flags.iter_mut().zip(chunk.iter()).enumerate() {
-                    let x = x0 + i;
-                    *f = (d.is_nan() & !occ[x] & trow[(x / 2).min(cw - 1)]) as u8;
-                }
-                flags[chunk.len()..].fill(0);
+                fill_flags(chunk, &occ[x0..x0 + chunk.len()], trow, x0, &mut flags);
                 let mut bits = crate::post::pack_bits(&flags);
                 while bits != 0 {
                     let i = bits.trailing_zeros() as usize;
@@ -2845,5 +2873,31 @@ mod tests {
         let mut d = vec![NONE; 4];
         fill_from_coarse(&mut d, &[false; 4], 4, &[5.0, 9.0], &[0.5, 0.5], 2, 1.0);
         assert!(d.iter().all(|v| v.is_nan()));
+    }
+
+    /// The vector flags against their definition — a hole, not occluded, under a trusted
+    /// coarse pixel `min(x / 2, cw − 1)` — over whole rows of even and odd widths, in the
+    /// 64-pixel parts that `fill_from_trusted` hands over.
+    #[test]
+    fn fill_flags_are_the_definition() {
+        let mut seed = 5u64;
+        for w in [2usize, 3, 63, 64, 65, 127, 128, 129, 200, 641] {
+            let cw = w / 2;
+            let d: Vec<f32> = (0..w)
+                .map(|_| if lcg(&mut seed) % 3 == 0 { NONE } else { 1.0 })
+                .collect();
+            let occ: Vec<bool> = (0..w).map(|_| lcg(&mut seed) % 4 == 0).collect();
+            let trow: Vec<bool> = (0..cw).map(|_| lcg(&mut seed) % 2 == 0).collect();
+            for x0 in (0..w).step_by(64) {
+                let n = (w - x0).min(64);
+                let mut flags = [7u8; 64];
+                fill_flags(&d[x0..x0 + n], &occ[x0..x0 + n], &trow, x0, &mut flags);
+                for (i, &f) in flags.iter().enumerate() {
+                    let x = x0 + i;
+                    let want = x < w && d[x].is_nan() && !occ[x] && trow[(x / 2).min(cw - 1)];
+                    assert_eq!(f, want as u8, "width {w}, pixel {x}");
+                }
+            }
+        }
     }
 }

@@ -490,13 +490,7 @@ impl Matcher {
         let occluded = &mut self.occluded;
         post::left_right_check_into(disp, &self.wta.right, w, cfg.lr_tolerance, occluded);
         post::remove_speckles(disp, w, h, cfg.speckle_size, cfg.speckle_diff);
-        // (In parallel: the rest of the stage is.)
-        let confidence: Vec<f32> = disp
-            .par_iter()
-            .zip(&self.wta.margin)
-            .map(|(d, m)| if d.is_nan() { 0.0 } else { m.clamp(1e-3, 1.0) })
-            .collect();
-        let matched = disp.par_iter().filter(|d| !d.is_nan()).count();
+        let (confidence, matched) = confidence_of(disp, &self.wta.margin, w);
         let matched_mask: Vec<bool> = if cfg.refine {
             disp.iter().map(|d| !d.is_nan()).collect()
         } else {
@@ -560,6 +554,42 @@ impl Matcher {
             timings: t,
         })
     }
+}
+
+/// The confidence of each pixel (its uniqueness margin clamped to 1e-3 ..= 1, 0 without an
+/// estimate) and the number of pixels with one, in one parallel pass over rows of `w` whose
+/// loops vectorise (a collected parallel iterator and a count took 0.24 ms a frame at
+/// 640x368 on one thread, four times this). The margins are finite, so max-then-min is the
+/// clamp.
+fn confidence_of(disp: &[f32], margin: &[f32], w: usize) -> (Vec<f32>, usize) {
+    let n = disp.len();
+    assert!(margin.len() == n && w > 0);
+    let mut out = Vec::with_capacity(n);
+    let matched = out.spare_capacity_mut()[..n]
+        .par_chunks_mut(w)
+        .zip(disp.par_chunks(w).zip(margin.par_chunks(w)))
+        .map(|(o, (d, m))| confidence_row(o, d, m))
+        .sum();
+    // SAFETY: every one of the n values was written above (the chunks cover 0 .. n).
+    unsafe { out.set_len(n) };
+    (out, matched)
+}
+
+/// One row of [`confidence_of`]; returns the row's count of estimates.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn confidence_row(out: &mut [std::mem::MaybeUninit<f32>], d: &[f32], m: &[f32]) -> usize {
+    let mut count = 0u32;
+    for ((o, &d), &m) in out.iter_mut().zip(d).zip(m) {
+        let found = !d.is_nan();
+        o.write(if found { m.max(1e-3).min(1.0) } else { 0.0 });
+        count += found as u32;
+    }
+    count as usize
 }
 
 /// One-off dense matching of a rectified pair (see [`Matcher::run`]; keep a [`Matcher`] when

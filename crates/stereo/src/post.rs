@@ -445,8 +445,11 @@ fn lr_row_avx2(l: &mut [f32], r: &[f32], tol: f32, occ: &mut [bool]) {
                 _mm256_blendv_ps(_mm256_set1_ps(NONE), d, keep),
             );
             let bits = _mm256_movemask_ps(o) as usize;
-            // Eight bools (0 or 1) from the mask's bits.
-            let bytes = (0..8).fold(0u64, |a, i| a | (((bits >> i) & 1) as u64) << (8 * i));
+            // Eight bools (0 or 1) from the mask's bits (a fold over the bits took 1 % of a
+            // frame): the multiply copies the 8 bits into every byte, the mask keeps bit i
+            // in byte i, and adding 0x7F carries a set bit to bit 7 (never out of the byte).
+            let t = (bits as u64).wrapping_mul(0x0101_0101_0101_0101) & 0x8040_2010_0804_0201;
+            let bytes = ((t + 0x7F7F_7F7F_7F7F_7F7F) >> 7) & 0x0101_0101_0101_0101;
             std::ptr::write_unaligned(occ.as_mut_ptr().add(x) as *mut u64, bytes);
         }
         x += 8;
@@ -745,10 +748,7 @@ pub fn fill(disp: &mut [f32], occluded: &[bool], w: usize, h: usize) {
 fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool) {
     // The holes' columns row by row (the candidate tables are in this order), rows in
     // parallel: counted, then written into their rows' parts of one list.
-    let counts: Vec<usize> = disp
-        .par_chunks(w.max(1))
-        .map(|row| row.iter().filter(|d| d.is_nan()).count())
-        .collect();
+    let counts: Vec<usize> = disp.par_chunks(w.max(1)).map(holes_in).collect();
     let total: usize = counts.iter().sum();
     if total == disp.len() {
         // No estimate at all.
@@ -808,6 +808,18 @@ fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool
                 fill_row(row, occ, &hole_x[r.clone()], cross, along, avx2);
             }
         });
+}
+
+/// The pixels without an estimate in `row` (in vector lanes: the portable build's count ran
+/// scalar).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn holes_in(row: &[f32]) -> usize {
+    row.iter().map(|d| d.is_nan() as u32).sum::<u32>() as usize
 }
 
 /// One of [`fill`]'s sweeps across rows in direction `(dx, dy)`: for each hole (`hole_x`,
@@ -870,21 +882,25 @@ fn fill_row(
     along.clear();
     along.resize(2 * n, NONE);
     let (left, right) = along.split_at_mut(n);
-    for (i, &x) in xs.iter().enumerate() {
+    // Branch-free (selects on the bits): branches on the neighbours were mispredicted at
+    // scattered holes. The neighbour past either end of the row is NONE.
+    let pick = |v: f32, carried: f32| {
+        let m = (v.is_nan() as u32).wrapping_neg();
+        f32::from_bits((carried.to_bits() & m) | (v.to_bits() & !m))
+    };
+    let mut carried = NONE;
+    for (l, &x) in left.iter_mut().zip(xs) {
         let x = x as usize;
-        left[i] = match x {
-            0 => NONE,
-            _ if row[x - 1].is_nan() => left[i - 1],
-            _ => row[x - 1],
-        };
+        let v = if x == 0 { NONE } else { row[x - 1] };
+        carried = pick(v, carried);
+        *l = carried;
     }
-    for (i, &x) in xs.iter().enumerate().rev() {
-        let x = x as usize;
-        right[i] = match x + 1 {
-            e if e == w => NONE,
-            e if row[e].is_nan() => right[i + 1],
-            e => row[e],
-        };
+    let mut carried = NONE;
+    for (r, &x) in right.iter_mut().zip(xs).rev() {
+        let x = x as usize + 1;
+        let v = if x == w { NONE } else { row[x] };
+        carried = pick(v, carried);
+        *r = carried;
     }
     const L: usize = 8;
     let mut done = 0;
