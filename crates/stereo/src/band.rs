@@ -34,8 +34,8 @@ const NEAR: i32 = (MID - 5) as i32;
 /// row kernels read it as one dword, whose broadcast is a plain load (a byte's broadcast
 /// needs a shuffle too, and its scalar load and moves cost four instructions a step).
 const MIN4: usize = STATE - 4;
-const _: () =
-    assert!(MID as i32 + NEAR + K as i32 + 1 <= MIN4 as i32 && MID as i32 - NEAR - 1 >= 0);
+// The windows read bytes MID − NEAR − 1 ..= MID + NEAR + K, before the minimum.
+const _: () = assert!((MID as i32 + NEAR + K as i32) < MIN4 as i32 && (MID as i32) > NEAR);
 /// Bytes of a pixel's [`Paths`], and the offsets of its diagonal states.
 const PATHS: usize = std::mem::size_of::<Paths>();
 const A: usize = std::mem::offset_of!(Paths, a);
@@ -2232,7 +2232,7 @@ pub fn fill_from_coarse(
 ))]
 fn fill_flags(d: &[f32], occ: &[bool], trow: &[bool], x0: usize, flags: &mut [u8; 64]) {
     let n = d.len();
-    assert!(n <= 64 && occ.len() == n && x0 % 2 == 0);
+    assert!(n <= 64 && occ.len() == n && x0.is_multiple_of(2));
     let cw = trow.len();
     let mut t = [0u8; 64];
     // The coarse flags of x0 .. x0 + n, two pixels each.
