@@ -2884,10 +2884,16 @@ mod tests {
         for w in [2usize, 3, 63, 64, 65, 127, 128, 129, 200, 641] {
             let cw = w / 2;
             let d: Vec<f32> = (0..w)
-                .map(|_| if lcg(&mut seed) % 3 == 0 { NONE } else { 1.0 })
+                .map(|_| {
+                    if lcg(&mut seed).is_multiple_of(3) {
+                        NONE
+                    } else {
+                        1.0
+                    }
+                })
                 .collect();
-            let occ: Vec<bool> = (0..w).map(|_| lcg(&mut seed) % 4 == 0).collect();
-            let trow: Vec<bool> = (0..cw).map(|_| lcg(&mut seed) % 2 == 0).collect();
+            let occ: Vec<bool> = (0..w).map(|_| lcg(&mut seed).is_multiple_of(4)).collect();
+            let trow: Vec<bool> = (0..cw).map(|_| lcg(&mut seed).is_multiple_of(2)).collect();
             for x0 in (0..w).step_by(64) {
                 let n = (w - x0).min(64);
                 let mut flags = [7u8; 64];

@@ -559,8 +559,7 @@ impl Matcher {
 /// The confidence of each pixel (its uniqueness margin clamped to 1e-3 ..= 1, 0 without an
 /// estimate) and the number of pixels with one, in one parallel pass over rows of `w` whose
 /// loops vectorise (a collected parallel iterator and a count took 0.24 ms a frame at
-/// 640x368 on one thread, four times this). The margins are finite, so max-then-min is the
-/// clamp.
+/// 640x368 on one thread, four times this).
 fn confidence_of(disp: &[f32], margin: &[f32], w: usize) -> (Vec<f32>, usize) {
     let n = disp.len();
     assert!(margin.len() == n && w > 0);
@@ -586,7 +585,7 @@ fn confidence_row(out: &mut [std::mem::MaybeUninit<f32>], d: &[f32], m: &[f32]) 
     let mut count = 0u32;
     for ((o, &d), &m) in out.iter_mut().zip(d).zip(m) {
         let found = !d.is_nan();
-        o.write(if found { m.max(1e-3).min(1.0) } else { 0.0 });
+        o.write(if found { m.clamp(1e-3, 1.0) } else { 0.0 });
         count += found as u32;
     }
     count as usize
