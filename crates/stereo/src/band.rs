@@ -107,15 +107,9 @@ pub fn offsets_into(
         extremes3x3(coarse, cw, rlo, rhi);
         let (rlo, rhi): (&[f32], &[f32]) = (rlo, rhi);
         smooth
-            .par_iter_mut()
-            .zip(rlo.par_iter().zip(rhi))
-            .for_each(|(s, (&lo, &hi))| {
-                *s = if hi - lo <= slack {
-                    band_start(lo + hi, top) as i16
-                } else {
-                    -1
-                };
-            });
+            .par_chunks_mut(cw)
+            .zip(rlo.par_chunks(cw).zip(rhi.par_chunks(cw)))
+            .for_each(|(s, (lo, hi))| smooth_starts(lo, hi, slack, top, s));
         let smooth: &[i16] = smooth;
         out.resize(w * h, 0);
         out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
@@ -154,6 +148,22 @@ pub fn offsets_into(
             }
         });
     });
+}
+
+/// One row of [`offsets_into`]'s smooth band starts: the start of a band centred on the
+/// neighbourhood's range where that range (`lo` ..= `hi`, coarse disparities) is at most
+/// `slack`, else −1 (a multiversioned row: the portable build's loop ran scalar).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn smooth_starts(lo: &[f32], hi: &[f32], slack: f32, top: i32, out: &mut [i16]) {
+    for ((s, &lo), &hi) in out.iter_mut().zip(lo).zip(hi) {
+        let start = band_start(lo + hi, top) as i16;
+        *s = if hi - lo <= slack { start } else { -1 };
+    }
 }
 
 /// Per pixel of a dense map `c` (rows of `cw`): the minimum and the maximum over its 3x3
@@ -2209,11 +2219,7 @@ pub fn fill_from_coarse(
             .par_chunks_mut(cw)
             .zip(coarse_conf.par_chunks(cw))
             .zip(lo.par_chunks(cw).zip(hi.par_chunks(cw)))
-            .for_each(|((t, c), (lo, hi))| {
-                for (((t, &c), &lo), &hi) in t.iter_mut().zip(c).zip(lo).zip(hi) {
-                    *t = c > 0.0 && hi - lo <= smooth;
-                }
-            });
+            .for_each(|((t, c), (lo, hi))| trusted_row(c, lo, hi, smooth, t));
         let trusted: &[bool] = trusted;
         fill_from_trusted(disp, occluded, w, coarse, cw, ch, trusted);
     });
@@ -2248,6 +2254,21 @@ fn fill_flags(d: &[f32], occ: &[bool], trow: &[bool], x0: usize, flags: &mut [u8
         *f = (d.is_nan() & !o) as u8 & t;
     }
     flags[n..].fill(0);
+}
+
+/// One coarse row of [`fill_from_coarse`]'s trust: matched (confidence `c` above 0) with a
+/// neighbourhood range `hi − lo` of at most `smooth` (a multiversioned row: the portable
+/// build's loop ran scalar).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn trusted_row(c: &[f32], lo: &[f32], hi: &[f32], smooth: f32, t: &mut [bool]) {
+    for (((t, &c), &lo), &hi) in t.iter_mut().zip(c).zip(lo).zip(hi) {
+        *t = (c > 0.0) & (hi - lo <= smooth);
+    }
 }
 
 /// [`fill_from_coarse`]'s holes, given which coarse pixels are trusted.

@@ -774,19 +774,7 @@ fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool
     parts
         .into_par_iter()
         .zip(disp.par_chunks(w))
-        .for_each(|(part, row)| {
-            // Branch-free compaction: every column is written at the next free place, which
-            // moves on only past a hole (a branch per pixel is mispredicted at many holes;
-            // `k < n` is true until the row's last hole).
-            let n = part.len();
-            let mut k = 0;
-            for (x, d) in row.iter().enumerate() {
-                if k < n {
-                    part[k] = x as u32;
-                }
-                k += d.is_nan() as usize;
-            }
-        });
+        .for_each(|(part, row)| hole_columns(row, part));
     // The six sweeps that cross rows, in parallel; `carry[x]` is the last estimate met on the
     // line through x. A row of carries is computed branch-free (holes are NaN, so they keep
     // the carried value), then read at the row's holes into the sweep's candidates. (The two
@@ -808,6 +796,33 @@ fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool
                 fill_row(row, occ, &hole_x[r.clone()], cross, along, avx2);
             }
         });
+}
+
+/// The columns of `row`'s holes, ascending, into `part` (as long as their count): 64 pixels
+/// at a time flagged in vector lanes and packed into bits, then visited bit by bit (the
+/// portable build's per-pixel compaction ran scalar over every pixel).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn hole_columns(row: &[f32], part: &mut [u32]) {
+    let mut k = 0;
+    let mut flags = [0u8; 64];
+    for (j, chunk) in row.chunks(64).enumerate() {
+        for (f, d) in flags.iter_mut().zip(chunk) {
+            *f = d.is_nan() as u8;
+        }
+        flags[chunk.len()..].fill(0);
+        let mut bits = pack_bits(&flags);
+        while bits != 0 {
+            part[k] = (64 * j) as u32 + bits.trailing_zeros();
+            bits &= bits - 1;
+            k += 1;
+        }
+    }
+    debug_assert_eq!(k, part.len(), "one place per hole");
 }
 
 /// The pixels without an estimate in `row` (in vector lanes: the portable build's count ran
@@ -1220,14 +1235,11 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     let centre = vec![wm_weight(0, 0, sigma); w];
     crate::with_scratch(&KEYS, |(dq, tmp, vw)| {
         // Fixed-point disparity, shifted into the key's high half.
-        dq.clear();
-        dq.par_extend(disp.par_iter().map(|&d| {
-            // Clamped in f32, so that the conversion is a plain vector one (a saturating `as
-            // u32` is not); the same values as clamping after it.
-            let q = (d.max(0.0) * scale + 0.5).min(65535.0);
-            // SAFETY: 0 <= q <= 65535 (max and min also map NaN into range).
-            (unsafe { q.to_int_unchecked::<i32>() } as u32) << 16
-        }));
+        // (Every value is written: a map of the same size keeps the buffer as it is.)
+        dq.resize(w * h, 0);
+        dq.par_chunks_mut(w)
+            .zip(disp.par_chunks(w))
+            .for_each(|(q, d)| quantise(d, scale, q));
         // Every value is written by the horizontal pass: no need to clear what the last call
         // left, nor (taking a prefix) to zero what a smaller map left.
         if tmp.len() < w * h {
@@ -1279,18 +1291,52 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
             }
         });
         let vw: &[u32] = vw;
-        out.par_chunks_mut(w).enumerate().for_each(|(y, orow)| {
-            let rows: [usize; 9] = std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
-            let dt: [&[u32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
-            let wt = tap_weights(&centre, y, |o, j| &vw[((o - 1) * n + j) * w..][..w]);
-            let mut keys = vec![0u32; w];
-            wm_row(dt, wt, &mut keys);
-            for (o, k) in orow.iter_mut().zip(keys) {
-                // (Through i32: the value fits, and u32 → f32 has no AVX2 instruction.)
-                *o = (k >> 16) as i32 as f32 / scale;
-            }
-        });
+        out.par_chunks_mut(w)
+            .enumerate()
+            .for_each_init(Vec::new, |keys, (y, orow)| {
+                let rows: [usize; 9] =
+                    std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
+                let dt: [&[u32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
+                let wt = tap_weights(&centre, y, |o, j| &vw[((o - 1) * n + j) * w..][..w]);
+                // (Every key is written by `wm_row`.)
+                keys.resize(w, 0);
+                wm_row(dt, wt, keys);
+                dequantise(keys, scale, orow);
+            });
     });
+}
+
+/// [`weighted_median`]'s fixed-point disparities, shifted into the keys' high halves, in
+/// vector lanes (the portable build's loop ran scalar).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn quantise(d: &[f32], scale: f32, out: &mut [u32]) {
+    for (o, &d) in out.iter_mut().zip(d) {
+        // Clamped in f32, so that the conversion is a plain vector one (a saturating `as u32`
+        // is not); the same values as clamping after it.
+        let q = (d.max(0.0) * scale + 0.5).min(65535.0);
+        // SAFETY: 0 <= q <= 65535 (max and min also map NaN into range).
+        *o = (unsafe { q.to_int_unchecked::<i32>() } as u32) << 16;
+    }
+}
+
+/// The disparities of [`weighted_median`]'s keys, in vector lanes (the portable build's loop,
+/// a division a pixel, ran scalar).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn dequantise(keys: &[u32], scale: f32, out: &mut [f32]) {
+    for (o, &k) in out.iter_mut().zip(keys) {
+        // (Through i32: the value fits, and u32 → f32 has no AVX2 instruction.)
+        *o = (k >> 16) as i32 as f32 / scale;
+    }
 }
 
 /// The largest value of `v` and 0.0, NaN ignored (`fold(0.0, f32::max)`), in 16 lanes: the
