@@ -57,12 +57,26 @@ pub fn downsample2(img: &GrayImage) -> GrayImage {
             &src[2 * y * sw..][..2 * w],
             &src[(2 * y + 1) * sw..][..2 * w],
         );
-        for (x, o) in row.iter_mut().enumerate() {
-            let s = a[2 * x] as u16 + a[2 * x + 1] as u16 + b[2 * x] as u16 + b[2 * x + 1] as u16;
-            *o = ((s + 2) / 4) as u8;
-        }
+        downsample_row(a, b, row);
     }
     GrayImage::from_raw(w as u32, h as u32, out).expect("w*h pixels")
+}
+
+/// One row of [`downsample2`] from the two full-size rows `a` and `b` (multiversioned: the
+/// portable build's loop ran at SSE2 width).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn downsample_row(a: &[u8], b: &[u8], out: &mut [u8]) {
+    let (a, _) = a.as_chunks::<2>();
+    let (b, _) = b.as_chunks::<2>();
+    for ((o, a), b) in out.iter_mut().zip(a).zip(b) {
+        let s = a[0] as u16 + a[1] as u16 + b[0] as u16 + b[1] as u16;
+        *o = ((s + 2) / 4) as u8;
+    }
 }
 
 /// Band offsets at full resolution from a dense half-resolution map `coarse` of the
