@@ -1342,8 +1342,23 @@ fn dequantise(keys: &[u32], scale: f32, out: &mut [f32]) {
 /// The largest value of `v` and 0.0, NaN ignored (`fold(0.0, f32::max)`), in 16 lanes: the
 /// one-value fold is a chain of dependent maxima, 0.45 ms over a 640x368 map (serial, on
 /// both levels of a match), the lanes 0.035 ms. The same value: the maximum of the numbers
-/// is one of them whatever the order (only the sign of a zero maximum could differ).
+/// is one of them whatever the order (only the sign of a zero maximum could differ). Parts of
+/// 64 K values in parallel (as one serial loop it left the other thread idle), each
+/// multiversioned.
 fn max_from_zero(v: &[f32]) -> f32 {
+    v.par_chunks(1 << 16)
+        .map(max_from_zero_part)
+        .reduce(|| 0.0, f32::max)
+}
+
+/// [`max_from_zero`] of one part.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl",
+    "x86_64+avx2",
+    "x86_64+sse4.1",
+    "aarch64+neon"
+))]
+fn max_from_zero_part(v: &[f32]) -> f32 {
     let mut lanes = [0.0f32; 16];
     let (blocks, rest) = v.as_chunks::<16>();
     for b in blocks {
@@ -1992,9 +2007,9 @@ mod tests {
     #[test]
     fn lane_maximum_is_the_fold() {
         // Lengths under, at and over a block of 16, NaN holes, negative values, a map with
-        // no value above 0 and one with no value at all.
+        // no value above 0 and one with no value at all; over 64 K values, several parts.
         let mut rng = 5u32;
-        for n in [0, 1, 15, 16, 17, 100, 1000] {
+        for n in [0, 1, 15, 16, 17, 100, 1000, 200_003] {
             let v: Vec<f32> = (0..n)
                 .map(|_| {
                     rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
