@@ -1221,7 +1221,7 @@ fn median9_lanes<const L: usize>(mut p: [[f32; L]; 9]) -> [f32; L] {
 pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32, out: &mut [f32]) {
     // Working memory kept per thread (fresh memory would be page-faulted in every call).
     thread_local! {
-        static KEYS: std::cell::RefCell<(Vec<u32>, Vec<u32>, Vec<u32>)> =
+        static KEYS: std::cell::RefCell<(Vec<u32>, Vec<u32>, Vec<u16>)> =
             const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
     }
     if w == 0 || h == 0 {
@@ -1250,7 +1250,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
         // (Each task's row buffers are reused across its rows: the pair weights' tails, past
         // what `pair_weights` writes, stay zero.)
         let n = w + 8;
-        let fresh = || (Vec::new(), Vec::new(), vec![0u32; 4 * n]);
+        let fresh = || (Vec::new(), Vec::new(), vec![0u16; 4 * n]);
         tmp.par_chunks_mut(w)
             .enumerate()
             .for_each_init(fresh, |(d, g, pairs), (y, orow)| {
@@ -1290,7 +1290,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
                 pair_weights(row(j), row(j + o), sigma, out);
             }
         });
-        let vw: &[u32] = vw;
+        let vw: &[u16] = vw;
         out.par_chunks_mut(w)
             .enumerate()
             .for_each_init(Vec::new, |keys, (y, orow)| {
@@ -1378,10 +1378,10 @@ fn max_from_zero_part(v: &[f32]) -> f32 {
 /// column; the vertical pass: output row `base`). Tap k looks `k − 4` away, so it is the pair
 /// (base + k, base + 4) before the centre and (base + 4, base + k) after it.
 fn tap_weights<'a>(
-    centre: &'a [u32],
+    centre: &'a [u16],
     base: usize,
-    pair: impl Fn(usize, usize) -> &'a [u32],
-) -> [&'a [u32]; 9] {
+    pair: impl Fn(usize, usize) -> &'a [u16],
+) -> [&'a [u16]; 9] {
     std::array::from_fn(|k| match k.cmp(&4) {
         std::cmp::Ordering::Less => pair(4 - k, base + k),
         std::cmp::Ordering::Equal => centre,
@@ -1391,14 +1391,14 @@ fn tap_weights<'a>(
 
 /// A tap's weight, 65535 / (1 + (ΔI/σ)²) truncated (a NaN from σ = 0 gives 0).
 #[inline(always)]
-fn wm_weight(a: u8, b: u8, sigma: f32) -> u32 {
+fn wm_weight(a: u8, b: u8, sigma: f32) -> u16 {
     let t = a.abs_diff(b) as f32 / sigma;
     let v = 65535.0 / (1.0 + t * t);
     // SAFETY: after max/min (which also map NaN to 0) v is in [0, 65535], so the conversion
     // is an exact truncation. `as` would saturate lane by lane and stop the loop vectorising.
     #[allow(clippy::manual_clamp)] // clamp would keep a NaN (from sigma 0), max maps it to 0
     unsafe {
-        v.max(0.0).min(65535.0).to_int_unchecked::<i32>() as u32
+        v.max(0.0).min(65535.0).to_int_unchecked::<i32>() as u16
     }
 }
 
@@ -1409,7 +1409,7 @@ fn wm_weight(a: u8, b: u8, sigma: f32) -> u32 {
     "x86_64+sse4.1",
     "aarch64+neon"
 ))]
-fn pair_weights(a: &[u8], b: &[u8], sigma: f32, out: &mut [u32]) {
+fn pair_weights(a: &[u8], b: &[u8], sigma: f32, out: &mut [u16]) {
     for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
         *o = wm_weight(a, b, sigma);
     }
@@ -1454,7 +1454,7 @@ macro_rules! sort9 {
 /// pixel x and `wt[k][x]` its weight; writes the median's key. Sixteen pixels at a time with
 /// AVX-512 (written out: the compiler's own 16-lane version of the loop below came out
 /// scalar), else the loop below, vectorised by the compiler.
-fn wm_row(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
+fn wm_row(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") && orow.len() >= 16 {
         // SAFETY: only with AVX-512 F, which the CPU reports.
@@ -1469,7 +1469,7 @@ fn wm_row(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
 /// own taps only, so pixels done twice get the same value twice).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
+unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
     use std::arch::x86_64::*;
     const L: usize = 16;
     let w = orow.len();
@@ -1482,7 +1482,7 @@ unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
         // SAFETY: 16 u32 at x0 <= w − 16 of slices w long (asserted).
         let mut k: [__m512i; 9] = std::array::from_fn(|i| unsafe {
             let d = _mm512_loadu_si512(dt[i].as_ptr().add(x0) as *const _);
-            let wv = _mm512_loadu_si512(wt[i].as_ptr().add(x0) as *const _);
+            let wv = _mm512_cvtepu16_epi32(_mm256_loadu_si256(wt[i].as_ptr().add(x0) as *const _));
             _mm512_or_si512(_mm512_and_si512(d, high), wv)
         });
         let cx = |a: &mut __m512i, b: &mut __m512i| {
@@ -1515,7 +1515,7 @@ unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
 }
 
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
-fn wm_row_auto(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
+fn wm_row_auto(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
     const L: usize = 8;
     let w = orow.len();
     assert!(dt.iter().all(|t| t.len() == w) && wt.iter().all(|t| t.len() == w));
@@ -1524,16 +1524,17 @@ fn wm_row_auto(dt: [&[u32]; 9], wt: [&[u32]; 9], orow: &mut [u32]) {
         let mut keys = [[0u32; L]; 9];
         for k in 0..9 {
             let dk: &[u32; L] = dt[k][x..x + L].try_into().expect("L values");
-            let wk: &[u32; L] = wt[k][x..x + L].try_into().expect("L values");
+            let wk: &[u16; L] = wt[k][x..x + L].try_into().expect("L values");
             for l in 0..L {
-                keys[k][l] = (dk[l] & 0xFFFF_0000) | wk[l];
+                keys[k][l] = (dk[l] & 0xFFFF_0000) | wk[l] as u32;
             }
         }
         orow[x..x + L].copy_from_slice(&weighted_median9_keys(keys));
         x += L;
     }
     for x in x..w {
-        let keys: [[u32; 1]; 9] = std::array::from_fn(|k| [(dt[k][x] & 0xFFFF_0000) | wt[k][x]]);
+        let keys: [[u32; 1]; 9] =
+            std::array::from_fn(|k| [(dt[k][x] & 0xFFFF_0000) | wt[k][x] as u32]);
         orow[x] = weighted_median9_keys(keys)[0];
     }
 }
