@@ -1221,7 +1221,7 @@ fn median9_lanes<const L: usize>(mut p: [[f32; L]; 9]) -> [f32; L] {
 pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32, out: &mut [f32]) {
     // Working memory kept per thread (fresh memory would be page-faulted in every call).
     thread_local! {
-        static KEYS: std::cell::RefCell<(Vec<u32>, Vec<u32>, Vec<u16>)> =
+        static KEYS: std::cell::RefCell<(Vec<u16>, Vec<u16>, Vec<u16>)> =
             const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
     }
     if w == 0 || h == 0 {
@@ -1234,7 +1234,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     // pass); the centre tap's is the same everywhere.
     let centre = vec![wm_weight(0, 0, sigma); w];
     crate::with_scratch(&KEYS, |(dq, tmp, vw)| {
-        // Fixed-point disparity, shifted into the key's high half.
+        // Fixed-point disparity (the keys' high half).
         // (Every value is written: a map of the same size keeps the buffer as it is.)
         dq.resize(w * h, 0);
         dq.par_chunks_mut(w)
@@ -1267,14 +1267,14 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
                 for (o, p) in (1..=4).zip(pairs.chunks_exact_mut(n)) {
                     pair_weights(&g[..n - o], &g[o..], sigma, &mut p[..n - o]);
                 }
-                let dt: [&[u32]; 9] = std::array::from_fn(|k| &d[k..k + w]);
+                let dt: [&[u16]; 9] = std::array::from_fn(|k| &d[k..k + w]);
                 let wt = tap_weights(&centre, 0, |o, j| &pairs[(o - 1) * n + j..][..w]);
                 wm_row(dt, wt, orow);
             });
         // Vertical, on the horizontal result (rows clamped at the image edges). The weights
         // between padded rows j and j + o (row j standing for image row j − 4, clamped), for
         // o = 1 ..= 4: `vw[(o − 1) · (h + 8) · w + j · w ..]`.
-        let tmp: &[u32] = tmp;
+        let tmp: &[u16] = tmp;
         let n = h + 8;
         let row = |j: usize| {
             let r = j.saturating_sub(4).min(h - 1);
@@ -1296,9 +1296,9 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
             .for_each_init(Vec::new, |keys, (y, orow)| {
                 let rows: [usize; 9] =
                     std::array::from_fn(|k| (y + k).saturating_sub(4).min(h - 1));
-                let dt: [&[u32]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
+                let dt: [&[u16]; 9] = std::array::from_fn(|k| &tmp[rows[k] * w..(rows[k] + 1) * w]);
                 let wt = tap_weights(&centre, y, |o, j| &vw[((o - 1) * n + j) * w..][..w]);
-                // (Every key is written by `wm_row`.)
+                // (Every value is written by `wm_row`.)
                 keys.resize(w, 0);
                 wm_row(dt, wt, keys);
                 dequantise(keys, scale, orow);
@@ -1306,25 +1306,25 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     });
 }
 
-/// [`weighted_median`]'s fixed-point disparities, shifted into the keys' high halves, in
-/// vector lanes (the portable build's loop ran scalar).
+/// [`weighted_median`]'s fixed-point disparities, in vector lanes (the portable build's loop
+/// ran scalar).
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl",
     "x86_64+avx2",
     "x86_64+sse4.1",
     "aarch64+neon"
 ))]
-fn quantise(d: &[f32], scale: f32, out: &mut [u32]) {
+fn quantise(d: &[f32], scale: f32, out: &mut [u16]) {
     for (o, &d) in out.iter_mut().zip(d) {
         // Clamped in f32, so that the conversion is a plain vector one (a saturating `as u32`
         // is not); the same values as clamping after it.
         let q = (d.max(0.0) * scale + 0.5).min(65535.0);
         // SAFETY: 0 <= q <= 65535 (max and min also map NaN into range).
-        *o = (unsafe { q.to_int_unchecked::<i32>() } as u32) << 16;
+        *o = unsafe { q.to_int_unchecked::<i32>() } as u16;
     }
 }
 
-/// The disparities of [`weighted_median`]'s keys, in vector lanes (the portable build's loop,
+/// The disparities of [`weighted_median`]'s fixed-point results, in vector lanes (the portable build's loop,
 /// a division a pixel, ran scalar).
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl",
@@ -1332,10 +1332,9 @@ fn quantise(d: &[f32], scale: f32, out: &mut [u32]) {
     "x86_64+sse4.1",
     "aarch64+neon"
 ))]
-fn dequantise(keys: &[u32], scale: f32, out: &mut [f32]) {
-    for (o, &k) in out.iter_mut().zip(keys) {
-        // (Through i32: the value fits, and u32 → f32 has no AVX2 instruction.)
-        *o = (k >> 16) as i32 as f32 / scale;
+fn dequantise(q: &[u16], scale: f32, out: &mut [f32]) {
+    for (o, &q) in out.iter_mut().zip(q) {
+        *o = q as f32 / scale;
     }
 }
 
@@ -1454,7 +1453,7 @@ macro_rules! sort9 {
 /// pixel x and `wt[k][x]` its weight; writes the median's key. Sixteen pixels at a time with
 /// AVX-512 (written out: the compiler's own 16-lane version of the loop below came out
 /// scalar), else the loop below, vectorised by the compiler.
-fn wm_row(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
+fn wm_row(dt: [&[u16]; 9], wt: [&[u16]; 9], orow: &mut [u16]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") && orow.len() >= 16 {
         // SAFETY: only with AVX-512 F, which the CPU reports.
@@ -1469,21 +1468,21 @@ fn wm_row(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
 /// own taps only, so pixels done twice get the same value twice).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
+unsafe fn wm_row_avx512(dt: [&[u16]; 9], wt: [&[u16]; 9], orow: &mut [u16]) {
     use std::arch::x86_64::*;
     const L: usize = 16;
     let w = orow.len();
     assert!(w >= L && dt.iter().all(|t| t.len() == w) && wt.iter().all(|t| t.len() == w));
-    let high = _mm512_set1_epi32(0xFFFF_0000u32 as i32);
     let low = _mm512_set1_epi32(0xFFFF);
     let mut x = 0;
     loop {
         let x0 = x.min(w - L);
         // SAFETY: 16 u32 at x0 <= w − 16 of slices w long (asserted).
         let mut k: [__m512i; 9] = std::array::from_fn(|i| unsafe {
-            let d = _mm512_loadu_si512(dt[i].as_ptr().add(x0) as *const _);
-            let wv = _mm512_cvtepu16_epi32(_mm256_loadu_si256(wt[i].as_ptr().add(x0) as *const _));
-            _mm512_or_si512(_mm512_and_si512(d, high), wv)
+            let load = |v: &[u16]| {
+                _mm512_cvtepu16_epi32(_mm256_loadu_si256(v.as_ptr().add(x0) as *const _))
+            };
+            _mm512_or_si512(_mm512_slli_epi32::<16>(load(dt[i])), load(wt[i]))
         });
         let cx = |a: &mut __m512i, b: &mut __m512i| {
             let (p, q) = (*a, *b);
@@ -1506,7 +1505,13 @@ unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
             found |= hit;
         }
         // SAFETY: as the loads.
-        unsafe { _mm512_storeu_si512(orow.as_mut_ptr().add(x0) as *mut _, out) };
+        // The median's disparity, the key's high half.
+        unsafe {
+            _mm256_storeu_si256(
+                orow.as_mut_ptr().add(x0) as *mut _,
+                _mm512_cvtepi32_epi16(_mm512_srli_epi32::<16>(out)),
+            )
+        };
         if x0 + L == w {
             break;
         }
@@ -1515,7 +1520,7 @@ unsafe fn wm_row_avx512(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
 }
 
 #[multiversion(targets("x86_64+avx2", "x86_64+sse4.1", "aarch64+neon"))]
-fn wm_row_auto(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
+fn wm_row_auto(dt: [&[u16]; 9], wt: [&[u16]; 9], orow: &mut [u16]) {
     const L: usize = 8;
     let w = orow.len();
     assert!(dt.iter().all(|t| t.len() == w) && wt.iter().all(|t| t.len() == w));
@@ -1523,19 +1528,21 @@ fn wm_row_auto(dt: [&[u32]; 9], wt: [&[u16]; 9], orow: &mut [u32]) {
     while x + L <= w {
         let mut keys = [[0u32; L]; 9];
         for k in 0..9 {
-            let dk: &[u32; L] = dt[k][x..x + L].try_into().expect("L values");
+            let dk: &[u16; L] = dt[k][x..x + L].try_into().expect("L values");
             let wk: &[u16; L] = wt[k][x..x + L].try_into().expect("L values");
             for l in 0..L {
-                keys[k][l] = (dk[l] & 0xFFFF_0000) | wk[l] as u32;
+                keys[k][l] = (dk[l] as u32) << 16 | wk[l] as u32;
             }
         }
-        orow[x..x + L].copy_from_slice(&weighted_median9_keys(keys));
+        for (o, k) in orow[x..x + L].iter_mut().zip(weighted_median9_keys(keys)) {
+            *o = (k >> 16) as u16;
+        }
         x += L;
     }
     for x in x..w {
         let keys: [[u32; 1]; 9] =
-            std::array::from_fn(|k| [(dt[k][x] & 0xFFFF_0000) | wt[k][x] as u32]);
-        orow[x] = weighted_median9_keys(keys)[0];
+            std::array::from_fn(|k| [(dt[k][x] as u32) << 16 | wt[k][x] as u32]);
+        orow[x] = (weighted_median9_keys(keys)[0] >> 16) as u16;
     }
 }
 
