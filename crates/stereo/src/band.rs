@@ -100,10 +100,40 @@ pub fn offsets_into(
     d_count: usize,
     out: &mut Vec<u16>,
 ) {
+    let mut range = Extremes::default();
+    range.compute(coarse, small.width() as usize);
+    offsets_from(coarse, &range, small, full, d_count, out)
+}
+
+/// The minimum and the maximum over each pixel's 3x3 neighbourhood of a coarse map, which
+/// both the band offsets ([`offsets_from`]) and the coarse fill ([`fill_from_coarse_with`])
+/// read: made once a match.
+#[derive(Debug, Clone, Default)]
+pub struct Extremes {
+    lo: Vec<f32>,
+    hi: Vec<f32>,
+}
+
+impl Extremes {
+    /// The extremes of the dense map `c` with rows of `cw`, keeping the memory.
+    pub fn compute(&mut self, c: &[f32], cw: usize) {
+        extremes3x3(c, cw, &mut self.lo, &mut self.hi);
+    }
+}
+
+/// [`offsets_into`] with the coarse map's [`Extremes`] (`range`) made already.
+pub fn offsets_from(
+    coarse: &[f32],
+    range: &Extremes,
+    small: &GrayImage,
+    full: &GrayImage,
+    d_count: usize,
+    out: &mut Vec<u16>,
+) {
     // Working memory kept per thread (fresh memory would be page-faulted in every call).
     thread_local! {
-        static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>, Vec<i16>)> =
-            const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+        static SCRATCH: std::cell::RefCell<Vec<i16>> =
+            const { std::cell::RefCell::new(Vec::new()) };
     }
     let (cw, ch) = (small.width() as usize, small.height() as usize);
     let (w, h) = (full.width() as usize, full.height() as usize);
@@ -115,11 +145,11 @@ pub fn offsets_into(
     let (si, fi) = (small.as_raw(), full.as_raw());
     let top = d_count.saturating_sub(K) as i32;
     let slack = (K - 6) as f32 / 2.0;
-    crate::with_scratch(&SCRATCH, |(rlo, rhi, smooth)| {
+    assert!(range.lo.len() == coarse.len() && range.hi.len() == coarse.len());
+    crate::with_scratch(&SCRATCH, |smooth| {
         smooth.resize(cw * ch, 0);
         // Per coarse pixel: the band start when its 3x3 neighbourhood is smooth, else −1.
-        extremes3x3(coarse, cw, rlo, rhi);
-        let (rlo, rhi): (&[f32], &[f32]) = (rlo, rhi);
+        let (rlo, rhi): (&[f32], &[f32]) = (&range.lo, &range.hi);
         smooth
             .par_chunks_mut(cw)
             .zip(rlo.par_chunks(cw).zip(rhi.par_chunks(cw)))
@@ -2252,10 +2282,27 @@ pub fn fill_from_coarse(
     cw: usize,
     smooth: f32,
 ) {
+    let mut range = Extremes::default();
+    range.compute(coarse, cw);
+    fill_from_coarse_with(disp, occluded, w, coarse, &range, coarse_conf, cw, smooth)
+}
+
+/// [`fill_from_coarse`] with the coarse map's [`Extremes`] (`range`) made already.
+#[allow(clippy::too_many_arguments)]
+pub fn fill_from_coarse_with(
+    disp: &mut [f32],
+    occluded: &[bool],
+    w: usize,
+    coarse: &[f32],
+    range: &Extremes,
+    coarse_conf: &[f32],
+    cw: usize,
+    smooth: f32,
+) {
     // Working memory kept per thread (fresh memory would be page-faulted in every call).
     thread_local! {
-        static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>, Vec<bool>)> =
-            const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+        static SCRATCH: std::cell::RefCell<Vec<bool>> =
+            const { std::cell::RefCell::new(Vec::new()) };
     }
     let ch = coarse.len() / cw;
     assert_eq!(
@@ -2263,9 +2310,10 @@ pub fn fill_from_coarse(
         coarse.len(),
         "a confidence per coarse pixel"
     );
-    crate::with_scratch(&SCRATCH, |(lo, hi, trusted)| {
+    assert!(range.lo.len() == coarse.len() && range.hi.len() == coarse.len());
+    let (lo, hi) = (&range.lo, &range.hi);
+    crate::with_scratch(&SCRATCH, |trusted| {
         // Per coarse pixel, once: matched, with a smooth 3x3 neighbourhood.
-        extremes3x3(coarse, cw, lo, hi);
         trusted.resize(coarse.len(), false);
         trusted
             .par_chunks_mut(cw)

@@ -318,6 +318,7 @@ pub struct Matcher {
     coarse_disp: Vec<f32>,
     coarse_conf: Vec<f32>,
     coarse_w: usize,
+    coarse_range: band::Extremes,
 }
 
 impl Matcher {
@@ -340,6 +341,7 @@ impl Matcher {
             coarse_disp: Vec::new(),
             coarse_conf: Vec::new(),
             coarse_w: 0,
+            coarse_range: band::Extremes::default(),
         })
     }
 
@@ -418,7 +420,10 @@ impl Matcher {
             });
             let (lc, rc) = rayon::join(|| band::downsample2(left), || band::downsample2(right));
             let c = coarse.run(&lc, &rc)?;
-            band::offsets_into(&c.disparity.data, &lc, left, dc, &mut self.offsets);
+            self.coarse_range
+                .compute(&c.disparity.data, lc.width() as usize);
+            let range = &self.coarse_range;
+            band::offsets_from(&c.disparity.data, range, &lc, left, dc, &mut self.offsets);
             self.coarse_conf = c.confidence;
             self.coarse_disp = c.disparity.data;
             self.coarse_w = lc.width() as usize;
@@ -499,11 +504,12 @@ impl Matcher {
         t.lr_speckle_ms = ms(t5);
         let t6 = Instant::now();
         if banded {
-            band::fill_from_coarse(
+            band::fill_from_coarse_with(
                 disp,
                 occluded,
                 w,
                 &self.coarse_disp,
+                &self.coarse_range,
                 &self.coarse_conf,
                 self.coarse_w,
                 1.0,
