@@ -2616,7 +2616,8 @@ mod tests {
                 // Shifts of every kind: none, register shuffles, straight from a state (up to
                 // ±NEAR), from the padded copy, the band's edges.
                 let jumps = [
-                    0, 0, 1, -1, 2, -2, 7, -9, 14, -14, 15, -15, 40, -40, 31, -32, 33, -33, 34,
+                    0, 0, 1, -1, 2, -2, 7, -9, 11, -11, 12, -12, 14, -14, 15, -15, 40, -40, 31,
+                    -32, 33, -33, 34,
                 ];
                 o = (o + jumps[lcg(&mut seed) as usize % jumps.len()]).clamp(0, 40);
                 o as u16
