@@ -780,10 +780,13 @@ fn fill_with(disp: &mut [f32], occluded: &[bool], w: usize, h: usize, avx2: bool
     // the carried value), then read at the row's holes into the sweep's candidates. (The two
     // along a row are read from the row itself in `fill_row`.)
     let src: &[f32] = disp;
-    let sweeps: Vec<Vec<f32>> = CROSS_DIRS
-        .par_iter()
-        .map(|&dir| sweep(src, w, h, &hole_x, &row_start, dir))
-        .collect();
+    // Down the rows and up, each with its three directions in one sweep (the map read twice,
+    // not six times), the two at once; then in the order of `CROSS_DIRS`.
+    let ([d0, d1, d2], [u0, u1, u2]) = rayon::join(
+        || sweeps3(src, w, h, &hole_x, &row_start, 1, DOWN_DX),
+        || sweeps3(src, w, h, &hole_x, &row_start, -1, UP_DX),
+    );
+    let sweeps = [d0, u0, d1, u1, u2, d2];
     // Every hole of a row from its eight candidates, rows in parallel (the sweeps read the
     // map before any hole was written).
     disp.par_chunks_mut(w)
@@ -837,41 +840,46 @@ fn holes_in(row: &[f32]) -> usize {
     row.iter().map(|d| d.is_nan() as u32).sum::<u32>() as usize
 }
 
-/// One of [`fill`]'s sweeps across rows in direction `(dx, dy)`: for each hole (`hole_x`,
-/// rows starting at `row_start`), the last estimate met on the line through it.
+/// Three of [`fill`]'s sweeps across rows, in directions `(dxs[k], dy)`, in one pass over the
+/// rows: for each hole (`hole_x`, rows starting at `row_start`), the last estimate met on
+/// the line through it, per direction.
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl",
     "x86_64+avx2",
     "x86_64+sse4.1",
     "aarch64+neon"
 ))]
-fn sweep(
+fn sweeps3(
     src: &[f32],
     w: usize,
     h: usize,
     hole_x: &[u32],
     row_start: &[usize],
-    (dx, dy): (isize, isize),
-) -> Vec<f32> {
-    let mut col = vec![NONE; hole_x.len()];
-    let mut carry = vec![NONE; w + 2];
-    let mut next = vec![NONE; w + 2];
+    dy: isize,
+    dxs: [isize; 3],
+) -> [Vec<f32>; 3] {
+    assert!(dxs.iter().all(|dx| dx.abs() <= 1));
+    let mut cols: [Vec<f32>; 3] = std::array::from_fn(|_| vec![NONE; hole_x.len()]);
+    let mut carry: [Vec<f32>; 3] = std::array::from_fn(|_| vec![NONE; w + 2]);
+    let mut next: [Vec<f32>; 3] = std::array::from_fn(|_| vec![NONE; w + 2]);
     for yi in 0..h {
         let y = if dy >= 0 { yi } else { h - 1 - yi };
         let row = &src[y * w..(y + 1) * w];
         let row_holes = &hole_x[row_start[y]..row_start[y + 1]];
-        // From the previous row (in sweep order), shifted by dx: carry is padded by one NONE
-        // on each side, so position x reads carry[1 + x - dx].
-        let from = &carry[(1 - dx) as usize..(1 - dx) as usize + w];
-        for (c, &x) in col[row_start[y]..].iter_mut().zip(row_holes) {
-            *c = from[x as usize];
-        }
-        for ((n, &c), &d) in next[1..w + 1].iter_mut().zip(from).zip(row) {
-            *n = if d.is_nan() { c } else { d };
+        for (((col, carry), next), &dx) in cols.iter_mut().zip(&carry).zip(&mut next).zip(&dxs) {
+            // From the previous row (in sweep order), shifted by dx: carry is padded by one
+            // NONE on each side, so position x reads carry[1 + x - dx].
+            let from = &carry[(1 - dx) as usize..(1 - dx) as usize + w];
+            for (c, &x) in col[row_start[y]..].iter_mut().zip(row_holes) {
+                *c = from[x as usize];
+            }
+            for ((n, &c), &d) in next[1..w + 1].iter_mut().zip(from).zip(row) {
+                *n = if d.is_nan() { c } else { d };
+            }
         }
         std::mem::swap(&mut carry, &mut next);
     }
-    col
+    cols
 }
 
 /// The directions of [`fill`]'s sweeps that cross rows, (dx, dy) per row step; with the two
@@ -879,6 +887,18 @@ fn sweep(
 /// (which the sorting network's result does not depend on, but keeping one order keeps
 /// ties of 0.0 and −0.0 where they were).
 const CROSS_DIRS: [(isize, isize); 6] = [(0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)];
+/// The directions of `CROSS_DIRS` down the rows (its 0th, 2nd and 5th) and up (1st, 3rd and
+/// 4th), the order in which [`fill_with`] puts its two sweeps' results back.
+const DOWN_DX: [isize; 3] = [CROSS_DIRS[0].0, CROSS_DIRS[2].0, CROSS_DIRS[5].0];
+const UP_DX: [isize; 3] = [CROSS_DIRS[1].0, CROSS_DIRS[3].0, CROSS_DIRS[4].0];
+const _: () = assert!(
+    CROSS_DIRS[0].1 == 1
+        && CROSS_DIRS[2].1 == 1
+        && CROSS_DIRS[5].1 == 1
+        && CROSS_DIRS[1].1 == -1
+        && CROSS_DIRS[3].1 == -1
+        && CROSS_DIRS[4].1 == -1
+);
 
 /// The holes `xs` (ascending columns) of one row: the nearest estimates on the left and on
 /// the right are read from the row (a hole's neighbour is either an estimate or a hole with
