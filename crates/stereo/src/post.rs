@@ -981,28 +981,36 @@ fn fill_row(
     }
 }
 
-/// Batcher's 19-comparator network sorting 8 values (the compare-exchanges in order).
-const SORT8: [(usize, usize); 19] = [
-    (0, 1),
-    (2, 3),
-    (4, 5),
-    (6, 7),
-    (0, 2),
-    (1, 3),
-    (4, 6),
-    (5, 7),
-    (1, 2),
-    (5, 6),
-    (0, 4),
-    (1, 5),
-    (2, 6),
-    (3, 7),
-    (2, 4),
-    (3, 5),
-    (1, 2),
-    (3, 4),
-    (5, 6),
-];
+/// Batcher's 19-comparator network sorting 8 values (the compare-exchanges in order), the
+/// one list: `with_sort8!(m!(args))` expands to `m!(args; (i, j) …)`.
+macro_rules! with_sort8 {
+    ($m:ident!($($args:tt)*)) => {
+        $m!($($args)*; (0, 1) (2, 3) (4, 5) (6, 7) (0, 2) (1, 3) (4, 6) (5, 7) (1, 2) (5, 6)
+            (0, 4) (1, 5) (2, 6) (3, 7) (2, 4) (3, 5) (1, 2) (3, 4) (5, 6))
+    };
+}
+
+/// The network's pairs as an array (for the tests).
+#[cfg(test)]
+macro_rules! pairs_array {
+    (; $(($i:literal, $j:literal))*) => { [$(($i, $j)),*] };
+}
+
+/// The network written out on `v` (an array indexed by constants, so that it lives in
+/// registers: a loop over the pairs kept it in memory, each compare-exchange waiting on the
+/// one before through a store and a load), `cx(a, b)` returning `(min, max)`.
+macro_rules! sort8_unrolled {
+    ($v:ident, $cx:expr; $(($i:literal, $j:literal))*) => {
+        $({
+            let (a, b) = $cx($v[$i], $v[$j]);
+            ($v[$i], $v[$j]) = (a, b);
+        })*
+    };
+}
+
+/// The pairs as an array, for the tests' reference sort.
+#[cfg(test)]
+const SORT8: [(usize, usize); 19] = with_sort8!(pairs_array!());
 
 /// [`fill_lanes`] on 8 holes with AVX2 intrinsics (the compiler leaves the portable lanes
 /// scalar): `c` the eight candidate slices (8 values each), `occ` and `xs` the holes' flags
@@ -1024,11 +1032,10 @@ unsafe fn fill_lanes_avx2(c: [&[f32]; 8], occ: [bool; 8], xs: &[u32]) -> [f32; 8
         n = _mm256_sub_epi32(n, _mm256_castps_si256(found));
         *v = _mm256_blendv_ps(inf, a, found);
     }
-    for (i, j) in SORT8 {
-        let (a, b) = (v[i], v[j]);
-        v[i] = _mm256_min_ps(a, b);
-        v[j] = _mm256_max_ps(b, a);
-    }
+    with_sort8!(sort8_unrolled!(v, |a, b| (
+        _mm256_min_ps(a, b),
+        _mm256_max_ps(b, a)
+    )));
     let one = _mm256_set1_epi32(1);
     let occ = _mm256_setr_epi32(
         -(occ[0] as i32),
@@ -1081,7 +1088,8 @@ fn cx<const L: usize>(a: &mut [f32; L], b: &mut [f32; L]) {
 
 /// [`fill`]'s choice for `L` holes at once (lane i of every input is one hole): `c` the eight
 /// candidates (NaN = none; 0 from the left, 1 from the right), `occ` whether the hole is
-/// occluded, `x` its column. Missing candidates sort last ([`SORT8`] on lanes).
+/// occluded, `x` its column. Missing candidates sort last (the network of [`with_sort8`] on
+/// lanes).
 #[inline(always)]
 fn fill_lanes<const L: usize>(c: [[f32; L]; 8], occ: [bool; L], x: [f32; L]) -> [f32; L] {
     let right = c[1];
@@ -1095,11 +1103,10 @@ fn fill_lanes<const L: usize>(c: [[f32; L]; 8], occ: [bool; L], x: [f32; L]) -> 
             }
         }
     }
-    for (i, j) in SORT8 {
-        let (mut a, mut b) = (v[i], v[j]);
+    with_sort8!(sort8_unrolled!(v, |mut a, mut b| {
         cx(&mut a, &mut b);
-        (v[i], v[j]) = (a, b);
-    }
+        (a, b)
+    }));
     let mut out = [0f32; L];
     for k in 0..L {
         // Occluded: the second lowest (background, but not a single outlier); else the
