@@ -900,11 +900,23 @@ fn pack_shifts<const DIAG: bool>(o: &[u16], op: &[u16], out: &mut [u32]) {
 }
 
 fn fresh_state() -> State {
-    let mut s = State([BIG; STATE]);
-    s[MID..MID + K].fill(0);
-    s[MIN4..].fill(0);
-    s
+    FRESH
 }
+
+/// A path's fresh start: every cost 0, minimum 0, sentinels around. A constant: built per
+/// call, its overlapping stores (the sentinels, then the zeros) and the copy's load were a
+/// store-forwarding stall every row (1.5 % of a frame).
+const FRESH: State = {
+    let mut s = [BIG; STATE];
+    let mut i = 0;
+    while i < STATE {
+        if (i >= MID && i < MID + K) || i >= MIN4 {
+            s[i] = 0;
+        }
+        i += 1;
+    }
+    State(s)
+};
 
 /// The edge-aware P2 of every path step of an image (P2 lowered across intensity edges,
 /// `Penalties::p2_between`), made once per image for both passes: a step between two pixels
