@@ -1817,14 +1817,8 @@ unsafe fn wta_row_avx512(
         v.resize(w + K, u16::MAX);
     }
     let mut win = RightWindow512::new();
-    // The block's keys, pixel by pixel, with a spare row: the sub-pixel gathers read 32 bits
-    // at u16 index bk + 1 <= 31, two bytes past a row.
-    #[repr(C, align(64))]
-    struct Keys([[u16; K]; N + 1]);
-    let mut stored = Keys([[u16::MAX; K]; N + 1]);
     // SAFETY (whole block): loads of 32 u16 at x · K of `f` and `b` for x < w (asserted
-    // lengths), of the 32-lane tables, and of the block's keys; gathers inside `stored`
-    // (masked to the lanes that read bk − 1 >= 0 and bk + 1 <= 31); stores of at most 16 lanes
+    // lengths) and of the 32-lane tables; stores of at most 16 lanes
     // at x0 of the rows (masked to the n pixels left); AVX-512 F/BW/VL is enabled here and
     // checked by the caller.
     unsafe {
@@ -1870,8 +1864,6 @@ unsafe fn wta_row_avx512(
                             inside,
                             _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane),
                         );
-                        // For the sub-pixel gathers.
-                        _mm512_store_si512(stored.0[i].as_mut_ptr() as *mut _, key);
                         // The window sees the sums with the outside lanes all ones.
                         win.place(x + 1 - o, &mut best_r, &mut d_r);
                         win.update(_mm512_mask_mov_epi16(ones, inside, v), o);
@@ -1959,27 +1951,24 @@ unsafe fn wta_row_avx512(
             let fit = keep
                 & _mm512_cmpgt_epi32_mask(bk, zero)
                 & _mm512_cmplt_epi32_mask(_mm512_add_epi32(bk, _mm512_set1_epi32(1)), valid);
-            // Byte offsets of the keys at bk − 1 and bk + 1 in `stored`.
-            let row = _mm512_slli_epi32::<6>(lane32);
-            let at_lo = _mm512_add_epi32(
-                row,
-                _mm512_slli_epi32::<1>(_mm512_sub_epi32(bk, _mm512_set1_epi32(1))),
+            // The keys at bk − 1 and bk + 1, straight from the block's key registers: per
+            // pixel and side one masked lane permute puts key[bk ∓ 1] into u16 lane 2i, the
+            // low half of u32 lane i (u16 lane 2i of bk ∓ 1 is its low half). Gathers from the
+            // keys stored to memory waited on those stores. Lanes outside `fit` get other
+            // keys, never used.
+            let (below, above) = (
+                _mm512_sub_epi32(bk, _mm512_set1_epi32(1)),
+                _mm512_add_epi32(bk, _mm512_set1_epi32(1)),
             );
-            let at_hi = _mm512_add_epi32(
-                row,
-                _mm512_slli_epi32::<1>(_mm512_add_epi32(bk, _mm512_set1_epi32(1))),
-            );
-            let base = stored.0.as_ptr() as *const i32;
-            let low16 = _mm512_set1_epi32(0xFFFF);
+            let (mut ka, mut kc) = (zero, zero);
+            for (i, &key) in keys.iter().enumerate() {
+                let lane: __mmask32 = 1 << (2 * i);
+                ka = _mm512_mask_permutexvar_epi16(ka, lane, below, key);
+                kc = _mm512_mask_permutexvar_epi16(kc, lane, above, key);
+            }
             // Sums from keys (inside lanes only: `fit` keeps bk + 1 < valid).
-            let a = _mm512_srli_epi32::<5>(_mm512_and_si512(
-                _mm512_mask_i32gather_epi32::<1>(zero, fit, at_lo, base),
-                low16,
-            ));
-            let c = _mm512_srli_epi32::<5>(_mm512_and_si512(
-                _mm512_mask_i32gather_epi32::<1>(zero, fit, at_hi, base),
-                low16,
-            ));
+            let a = _mm512_srli_epi32::<5>(ka);
+            let c = _mm512_srli_epi32::<5>(kc);
             let (a, c0, c) = (
                 _mm512_cvtepi32_ps(a),
                 _mm512_cvtepi32_ps(best),
