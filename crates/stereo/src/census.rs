@@ -126,15 +126,29 @@ unsafe fn census_row_avx512(
         unsafe {
             let load = |o: usize| _mm512_loadu_si512(pad.as_ptr().add(o + x0) as *const _);
             let c = load(centre);
-            // Byte j of every descriptor: comparisons 8j .. 8j + 8.
-            let a: [__m512i; 8] = std::array::from_fn(|j| {
-                let mut v = _mm512_setzero_si512();
-                for (bit, &o) in offsets.iter().enumerate().skip(8 * j).take(8) {
-                    let darker = _mm512_cmplt_epu8_mask(load(o), c);
-                    v = _mm512_mask_add_epi8(v, darker, v, _mm512_set1_epi8(1 << (bit % 8)));
-                }
-                v
-            });
+            // Byte j of every descriptor: comparisons 8j .. 8j + 8. Written out by a macro:
+            // built by `array::from_fn`, the closure was not inlined, and each comparison's
+            // byte went to memory.
+            macro_rules! byte {
+                ($j:expr) => {{
+                    let mut v = _mm512_setzero_si512();
+                    for (bit, &o) in offsets.iter().enumerate().skip(8 * $j).take(8) {
+                        let darker = _mm512_cmplt_epu8_mask(load(o), c);
+                        v = _mm512_mask_add_epi8(v, darker, v, _mm512_set1_epi8(1 << (bit % 8)));
+                    }
+                    v
+                }};
+            }
+            let a: [__m512i; 8] = [
+                byte!(0),
+                byte!(1),
+                byte!(2),
+                byte!(3),
+                byte!(4),
+                byte!(5),
+                byte!(6),
+                byte!(7),
+            ];
             // Transpose: per 128-bit lane (16 pixels), bytes → pairs → quads → descriptors.
             let t: [__m512i; 8] = std::array::from_fn(|i| {
                 let (p, q) = (a[i & !1], a[i | 1]);
