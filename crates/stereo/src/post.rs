@@ -1260,6 +1260,9 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
     // computed once for the two pixels that see each other (four offsets, not eight, per
     // pass); the centre tap's is the same everywhere.
     let centre = vec![wm_weight(0, 0, sigma); w];
+    // Every weight by its intensity difference, once a call.
+    let lut = WeightLut::new(sigma);
+    let lut = &lut;
     crate::with_scratch(&KEYS, |(dq, tmp, vw)| {
         // Fixed-point disparity (the keys' high half).
         // (Every value is written: a map of the same size keeps the buffer as it is.)
@@ -1292,7 +1295,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
                 g.extend(std::iter::repeat_n(gr[w - 1], 4));
                 // pairs[o − 1][j]: the weight between padded columns j and j + o.
                 for (o, p) in (1..=4).zip(pairs.chunks_exact_mut(n)) {
-                    pair_weights(&g[..n - o], &g[o..], sigma, &mut p[..n - o]);
+                    pair_weights(&g[..n - o], &g[o..], lut, &mut p[..n - o]);
                 }
                 let dt: [&[u16]; 9] = std::array::from_fn(|k| &d[k..k + w]);
                 let wt = tap_weights(&centre, 0, |o, j| &pairs[(o - 1) * n + j..][..w]);
@@ -1314,7 +1317,7 @@ pub fn weighted_median(disp: &[f32], img: &[u8], w: usize, h: usize, sigma: f32,
         vw.par_chunks_mut(w).enumerate().for_each(|(i, out)| {
             let (o, j) = (i / n + 1, i % n);
             if j + o < n {
-                pair_weights(row(j), row(j + o), sigma, out);
+                pair_weights(row(j), row(j + o), lut, out);
             }
         });
         let vw: &[u16] = vw;
@@ -1428,17 +1431,77 @@ fn wm_weight(a: u8, b: u8, sigma: f32) -> u16 {
     }
 }
 
-/// `out[i]` = the weight between `a[i]` and `b[i]`, in f32 lanes.
-#[multiversion(targets(
-    "x86_64+avx512f+avx512bw+avx512vl",
-    "x86_64+avx2",
-    "x86_64+sse4.1",
-    "aarch64+neon"
-))]
-fn pair_weights(a: &[u8], b: &[u8], sigma: f32, out: &mut [u16]) {
-    for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
-        *o = wm_weight(a, b, sigma);
+/// [`wm_weight`] for each intensity difference 0 ..= 255 (it depends on nothing else), in
+/// 64-byte rows for the AVX-512 lookup.
+#[repr(C, align(64))]
+struct WeightLut([u16; 256]);
+
+impl WeightLut {
+    fn new(sigma: f32) -> Self {
+        Self(std::array::from_fn(|d| wm_weight(0, d as u8, sigma)))
     }
+}
+
+/// `out[i]` = the weight between `a[i]` and `b[i]`, looked up by their difference: with
+/// AVX-512 BW, 32 at a time by word permutes of the table (the f32 formula, two divisions a
+/// weight, took twice as long), else one by one.
+fn pair_weights(a: &[u8], b: &[u8], lut: &WeightLut, out: &mut [u16]) {
+    let n = out.len();
+    assert!(a.len() >= n && b.len() >= n);
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512bw() {
+        // SAFETY: only with AVX-512 F/BW, which the CPU reports.
+        done = unsafe { pair_weights_avx512(a, b, lut, out) };
+    }
+    for ((o, &a), &b) in out[done..].iter_mut().zip(&a[done..]).zip(&b[done..]) {
+        *o = lut.0[a.abs_diff(b) as usize];
+    }
+}
+
+/// [`pair_weights`] with AVX-512 BW, 32 at a time: each difference indexes the 256-entry
+/// table as four 64-entry quarters (two-register word permutes), bits 6 and 7 choosing the
+/// quarter. Returns how many it did (a multiple of 32; the rest is the caller's).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn pair_weights_avx512(a: &[u8], b: &[u8], lut: &WeightLut, out: &mut [u16]) -> usize {
+    use std::arch::x86_64::*;
+    let n = out.len() / 32 * 32;
+    assert!(a.len() >= n && b.len() >= n);
+    // SAFETY: 64-byte loads of the table's eight rows; 32-byte loads of `a` and `b` and
+    // 64-byte stores of `out` at i + 32 <= n, inside all three (asserted).
+    unsafe {
+        let t: [__m512i; 8] =
+            std::array::from_fn(|k| _mm512_load_si512(lut.0.as_ptr().add(32 * k) as *const _));
+        let (bit6, bit7) = (_mm512_set1_epi16(64), _mm512_set1_epi16(128));
+        let mut i = 0;
+        while i < n {
+            let va = _mm256_loadu_si256(a.as_ptr().add(i) as *const __m256i);
+            let vb = _mm256_loadu_si256(b.as_ptr().add(i) as *const __m256i);
+            let d = _mm256_sub_epi8(_mm256_max_epu8(va, vb), _mm256_min_epu8(va, vb));
+            let d = _mm512_cvtepu8_epi16(d);
+            // Each quarter's entry at the low six bits (the permute reads those only).
+            let q: [__m512i; 4] = [
+                _mm512_permutex2var_epi16(t[0], d, t[1]),
+                _mm512_permutex2var_epi16(t[2], d, t[3]),
+                _mm512_permutex2var_epi16(t[4], d, t[5]),
+                _mm512_permutex2var_epi16(t[6], d, t[7]),
+            ];
+            let hi6 = _mm512_test_epi16_mask(d, bit6);
+            let lo = _mm512_mask_blend_epi16(hi6, q[0], q[1]);
+            let hi = _mm512_mask_blend_epi16(hi6, q[2], q[3]);
+            let w = _mm512_mask_blend_epi16(_mm512_test_epi16_mask(d, bit7), lo, hi);
+            _mm512_storeu_si512(out.as_mut_ptr().add(i) as *mut _, w);
+            i += 32;
+        }
+    }
+    n
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512bw() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
 }
 
 /// The 25-comparator sorting network for 9 inputs (Floyd; optimal size), written out:
@@ -2035,6 +2098,24 @@ mod tests {
                     at(k as isize % 3 - 1, k as isize / 3 - 1)
                 }));
                 assert_eq!(got[y * w + x], want, "({x}, {y})");
+            }
+        }
+    }
+
+    /// The looked-up weights (AVX-512 where the CPU has it, and the scalar tail) against the
+    /// formula, for every pair of intensities, in rows whose length is not a multiple of 32.
+    #[test]
+    fn pair_weights_are_the_formula() {
+        for sigma in [20.0f32, 3.5, 0.0] {
+            let lut = WeightLut::new(sigma);
+            for a in 0..=255u8 {
+                let b: Vec<u8> = (0..=255u8).collect();
+                let a_row = vec![a; 256];
+                let mut out = vec![0u16; 250];
+                pair_weights(&a_row, &b, &lut, &mut out);
+                for (i, &o) in out.iter().enumerate() {
+                    assert_eq!(o, wm_weight(a, b[i], sigma), "σ {sigma}, {a} and {}", b[i]);
+                }
             }
         }
     }
