@@ -621,7 +621,7 @@ macro_rules! row_kernel {
     unsafe {
         let big = _mm256_set1_epi8(-1);
         let p1v = _mm256_set1_epi8(p1 as i8);
-        // The minimum of `v` in each of the low four bytes (the rest: what is left).
+        // The minimum of `v` in every byte (the state keeps the low four).
         let hmin4 = |v: __m256i| -> __m128i {
             let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
             let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
