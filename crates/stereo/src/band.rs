@@ -607,7 +607,7 @@ macro_rules! row_kernel {
     assert!(orow.len() == w * K);
     // Streaming (non-temporal) stores need the sums' rows aligned to their 64 bytes.
     let stream = stream && (orow.as_ptr() as usize).is_multiple_of(64);
-    let empty = fresh_state();
+    let empty = FRESH;
     // Padded copies for large shifts: `far` takes a state's K values at 2K (the rest stays
     // BIG), `big_row` is all BIG.
     let mut far = [BIG; 5 * K];
@@ -899,10 +899,6 @@ fn pack_shifts<const DIAG: bool>(o: &[u16], op: &[u16], out: &mut [u32]) {
     }
 }
 
-fn fresh_state() -> State {
-    FRESH
-}
-
 /// A path's fresh start: every cost 0, minimum 0, sentinels around. A constant: built per
 /// call, its overlapping stores (the sentinels, then the zeros) and the copy's load were a
 /// store-forwarding stall every row (1.5 % of a frame).
@@ -1089,7 +1085,7 @@ impl PassState {
     }
 
     fn with_kernels(w: usize, pen: Penalties, forward: bool, kernel: Kernel) -> Self {
-        let empty = fresh_state();
+        let empty = FRESH;
         let paths = Paths {
             v: empty,
             a: empty,
@@ -1171,7 +1167,7 @@ fn pass_row_body(
     let p1 = pen.p1 as u8;
     let lut = st.lut;
     let p2_of = |a: u8, b: u8| lut[a.abs_diff(b) as usize];
-    let empty = fresh_state();
+    let empty = FRESH;
     let (prev, cur, hz) = (&mut st.prev, &mut st.cur, &mut st.hz);
     let y = if forward { ys } else { h - 1 - ys };
     let yp = match (ys, forward) {
@@ -2521,7 +2517,7 @@ mod tests {
         lq[5] = 0;
         let prev = state_of(&lq);
         let c = [1u8; K];
-        let mut out = fresh_state();
+        let mut out = FRESH;
         let m = step(&c, &prev, 2, 0, 5, 20, &mut out);
         let mut want = [21u8; K];
         (want[2], want[3], want[4]) = (6, 1, 6);

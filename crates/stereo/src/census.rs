@@ -75,8 +75,9 @@ pub fn census_window_into(img: &GrayImage, ww: usize, wh: usize, out: &mut Vec<u
     });
 }
 
+/// Whether the CPU has AVX-512 F and BW (the census and the weighted median's weight lookup).
 #[cfg(target_arch = "x86_64")]
-fn has_avx512bw() -> bool {
+pub(crate) fn has_avx512bw() -> bool {
     std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512bw")
 }

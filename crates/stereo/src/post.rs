@@ -1354,8 +1354,8 @@ fn quantise(d: &[f32], scale: f32, out: &mut [u16]) {
     }
 }
 
-/// The disparities of [`weighted_median`]'s fixed-point results, in vector lanes (the portable build's loop,
-/// a division a pixel, ran scalar).
+/// The disparities of [`weighted_median`]'s fixed-point results, in vector lanes (the
+/// portable build's loop, a division a pixel, ran scalar).
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl",
     "x86_64+avx2",
@@ -1450,7 +1450,7 @@ fn pair_weights(a: &[u8], b: &[u8], lut: &WeightLut, out: &mut [u16]) {
     assert!(a.len() >= n && b.len() >= n);
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if has_avx512bw() {
+    if crate::census::has_avx512bw() {
         // SAFETY: only with AVX-512 F/BW, which the CPU reports.
         done = unsafe { pair_weights_avx512(a, b, lut, out) };
     }
@@ -1496,12 +1496,6 @@ fn pair_weights_avx512(a: &[u8], b: &[u8], lut: &WeightLut, out: &mut [u16]) -> 
         }
     }
     n
-}
-
-#[cfg(target_arch = "x86_64")]
-fn has_avx512bw() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
 }
 
 /// The 25-comparator sorting network for 9 inputs (Floyd; optimal size), written out:
