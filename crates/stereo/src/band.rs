@@ -446,7 +446,7 @@ fn cost_volume_with(
     max_cost: u8,
     out: &mut Vec<u8>,
 ) {
-    out.resize(left.len() * K, 0);
+    crate::mem::resize(out, left.len() * K, 0);
     out.par_chunks_mut(w * K)
         .zip(left.par_chunks(w).zip(right.par_chunks(w)))
         .zip(off.par_chunks(w))
@@ -1354,7 +1354,7 @@ pub fn aggregate_wta_with(
     let row = w * K;
     // The sums' rows start at 64-byte boundaries (each is w cache lines), for the streaming
     // stores: the volume starts at the first boundary of a buffer 32 values longer.
-    vol.resize(h * row + 32, 0);
+    crate::mem::resize(vol, h * row + 32, 0);
     let skip = vol.as_ptr().align_offset(64).min(32);
     let vol = &mut vol[skip..skip + h * row];
     mem.p2.compute(input);

@@ -310,7 +310,7 @@ pub fn cost_volume(left: &[u64], right: &[u64], w: usize, d_count: usize) -> Vec
 
 /// [`cost_volume`] into a reused buffer (every element is overwritten).
 pub fn cost_volume_into(left: &[u64], right: &[u64], w: usize, d_count: usize, out: &mut Vec<u8>) {
-    out.resize(left.len() * d_count, 0);
+    crate::mem::resize(out, left.len() * d_count, 0);
     out.par_chunks_mut(w * d_count)
         .zip(left.par_chunks(w).zip(right.par_chunks(w)))
         .for_each(|(o, (l, r))| cost_row(l, r, d_count, o));

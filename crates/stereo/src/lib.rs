@@ -11,6 +11,7 @@ pub mod band;
 pub mod census;
 pub mod eval;
 pub mod features;
+mod mem;
 pub mod post;
 pub mod rectify;
 pub mod refine;

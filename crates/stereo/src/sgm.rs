@@ -461,8 +461,8 @@ pub fn aggregate_into(
     f: &mut Vec<u16>,
     b: &mut Vec<u16>,
 ) {
-    f.resize(cost.len(), 0);
-    b.resize(cost.len(), 0);
+    crate::mem::resize(f, cost.len(), 0);
+    crate::mem::resize(b, cost.len(), 0);
     rayon::join(
         || pass(cost, guide, dims, pen, true, f),
         || pass(cost, guide, dims, pen, false, b),
