@@ -623,12 +623,16 @@ macro_rules! row_kernel {
     unsafe {
         let big = _mm256_set1_epi8(-1);
         let p1v = _mm256_set1_epi8(p1 as i8);
-        // The minimum of `v` in every byte (the state keeps the low four).
-        let hmin4 = |v: __m256i| -> __m128i {
+        // The 16 byte minima of v's halves as 8 words, each the lesser of a pair of them,
+        // for PHMINPOSUW: two steps deep where a half-register shift and a widening were
+        // three (the horizontal path waits on this minimum every pixel: a pass about 5 %
+        // faster, by turns).
+        let byte_pairs = |v: __m256i| -> __m128i {
             let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
-            let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
-            _mm_broadcastb_epi8(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)))
+            _mm_min_epu16(_mm_and_si128(r, _mm_set1_epi16(0xFF)), _mm_srli_epi16::<8>(r))
         };
+        // The minimum of `v` in every byte (the state keeps the low four).
+        let hmin4 = |v: __m256i| -> __m128i { _mm_broadcastb_epi8(_mm_minpos_epu16(byte_pairs(v))) };
         // The step from the three windows of the previous state (band index k − 1, k, k + 1)
         // with cost `c`, the previous minimum `mq` and P2 `p2` (both in every lane).
         let core =
@@ -640,9 +644,7 @@ macro_rules! row_kernel {
             };
         // The minimum of `v` in every lane (PHMINPOSUW leaves it in the low byte).
         let hmin_all = |v: __m256i| -> __m256i {
-            let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
-            let r = _mm_min_epu8(r, _mm_srli_si128::<8>(r));
-            _mm256_broadcastb_epi8(_mm_minpos_epu16(_mm_cvtepu8_epi16(r)))
+            _mm256_broadcastb_epi8(_mm_minpos_epu16(byte_pairs(v)))
         };
         let splat = |b: *const u8| _mm256_set1_epi8(*b as i8);
         // A state's minimum (four equal bytes at `m`) in every lane.
@@ -2782,7 +2784,9 @@ mod tests {
             let mut o = 10i32;
             let off: Vec<u16> = (0..w)
                 .map(|_| {
-                    o = (o + [0, 0, 0, 1, -1, 2, 9, -12][lcg(&mut seed) as usize % 8]).clamp(0, 60);
+                    // (±40: beyond the right view's register window.)
+                    let jumps = [0, 0, 0, 1, -1, 2, 9, -12, 40, -40];
+                    o = (o + jumps[lcg(&mut seed) as usize % jumps.len()]).clamp(0, 60);
                     o as u16
                 })
                 .collect();
