@@ -634,13 +634,17 @@ macro_rules! row_kernel {
         // The minimum of `v` in every byte (the state keeps the low four).
         let hmin4 = |v: __m256i| -> __m128i { _mm_broadcastb_epi8(_mm_minpos_epu16(byte_pairs(v))) };
         // The step from the three windows of the previous state (band index k − 1, k, k + 1)
-        // with cost `c`, the previous minimum `mq` and P2 `p2` (both in every lane).
+        // with cost `c`, the previous minimum `mq` and P2 `p2` (both in every lane):
+        // C + min(L, L± + P1, mq + P2) − mq as C + min(min(L, L± + P1) − mq, P2). The same
+        // values: every L (and BIG) is at least mq, and where mq + P2 saturates the jump never
+        // wins either way; L stays below C + P2 <= 252, so nothing wraps. One instruction
+        // fewer, and mq two steps from the result instead of three (the horizontal path waits
+        // on it every pixel).
         let core =
             |c: __m256i, lo: __m256i, mid: __m256i, hi: __m256i, mq: __m256i, p2: __m256i| {
                 let near = _mm256_adds_epu8(_mm256_min_epu8(lo, hi), p1v);
-                let jump = _mm256_adds_epu8(mq, p2);
-                let best = _mm256_min_epu8(_mm256_min_epu8(mid, near), jump);
-                _mm256_add_epi8(c, _mm256_sub_epi8(best, mq))
+                let local = _mm256_sub_epi8(_mm256_min_epu8(mid, near), mq);
+                _mm256_add_epi8(c, _mm256_min_epu8(local, p2))
             };
         // The minimum of `v` in every lane (PHMINPOSUW leaves it in the low byte).
         let hmin_all = |v: __m256i| -> __m256i {
@@ -2610,13 +2614,22 @@ mod tests {
     fn the_avx2_pass_equals_the_portable_one() {
         // Whole passes (the AVX2 vertical/diagonal steps, the register-kept horizontal path
         // and its shuffles) over a random volume with offsets that jump by 0, ±1, ±2, more, and
-        // beyond a band (no overlap); with all eight paths and with four.
+        // beyond a band (no overlap); with all eight paths and with four; at the default
+        // penalties and at the largest P2 (190, constant: costs up to 62 + 190, where the
+        // jump saturates).
+        let most = Penalties {
+            p1: 40,
+            p2: crate::sgm::MAX_P2,
+            p2_gamma: 0,
+        };
         for diagonals in [true, false] {
-            avx2_pass_equals_the_portable_one(diagonals);
+            for pen in [penalties(), most] {
+                avx2_pass_equals_the_portable_one(diagonals, pen);
+            }
         }
     }
 
-    fn avx2_pass_equals_the_portable_one(diagonals: bool) {
+    fn avx2_pass_equals_the_portable_one(diagonals: bool, pen: Penalties) {
         let (w, h) = (37, 9);
         let mut seed = 9u64;
         let (cost, guide) = random_volume(w, h, &mut seed);
@@ -2634,7 +2647,6 @@ mod tests {
             })
             .collect();
         let dims = Dims { w, h, d: 72 };
-        let pen = penalties();
         let input = PassInput {
             cost: &cost,
             off: &off,
@@ -2685,7 +2697,10 @@ mod tests {
             assert!(same(&want.left, &got.left));
             assert!(same(&want.margin, &got.margin));
             assert!(same(&want.right, &got.right));
-            assert!(got.left.iter().filter(|v| !v.is_nan()).count() > w * h / 4);
+            if pen == penalties() {
+                // (Not vacuous: at the default penalties most pixels are unique.)
+                assert!(got.left.iter().filter(|v| !v.is_nan()).count() > w * h / 4);
+            }
         }
     }
 
