@@ -24,6 +24,9 @@ struct Row {
     disparities: usize,
     deepfly: Scores,
     deepfly_ms: f64,
+    /// The default on a rayon pool of one thread (against OpenCV's one-thread time: the
+    /// like-for-like ratio, which the host's second core coming and going does not move).
+    deepfly_1thread_ms: f64,
     /// The first call, which also allocates (and page-faults) the working memory.
     deepfly_first_call_ms: f64,
     /// With the slanted-plane refinement (`refine = true`).
@@ -104,6 +107,12 @@ fn main() {
             }
         };
     let mut peer: HashMap<String, serde_json::Value> = HashMap::new();
+    // The index of the setting timed on `one`, a pool of one thread.
+    const ONE_THREAD: usize = 3;
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("a one-thread pool");
     let mut rows = Vec::new();
     for scene in &scenes {
         let mut cfg = SgmConfig {
@@ -133,6 +142,8 @@ fn main() {
                 fine_paths: 4,
                 ..cfg
             },
+            // The default again, run on the one-thread pool.
+            cfg,
         ];
         let mut matchers: Vec<Matcher> =
             settings.iter().map(|c| Matcher::new(*c).unwrap()).collect();
@@ -141,16 +152,23 @@ fn main() {
             .unwrap()
             .timings
             .total_ms;
-        for m in &mut matchers[1..] {
+        for m in &mut matchers[1..ONE_THREAD] {
             m.run(&scene.left, &scene.right).unwrap();
         }
-        let mut best = [f64::MAX; 3];
-        let mut last: Vec<Option<StereoOutput>> = vec![None, None, None];
+        one.install(|| matchers[ONE_THREAD].run(&scene.left, &scene.right))
+            .unwrap();
+        let mut best = [f64::MAX; 4];
+        let mut last: Vec<Option<StereoOutput>> = vec![None, None, None, None];
         for _ in 0..2 {
-            let mut times: [Vec<f64>; 3] = Default::default();
+            let mut times: [Vec<f64>; 4] = Default::default();
             for (i, m) in matchers.iter_mut().enumerate() {
                 for _ in 0..runs {
-                    let o = m.run(&scene.left, &scene.right).unwrap();
+                    let o = if i == ONE_THREAD {
+                        one.install(|| m.run(&scene.left, &scene.right))
+                    } else {
+                        m.run(&scene.left, &scene.right)
+                    }
+                    .unwrap();
                     times[i].push(o.timings.total_ms);
                     last[i] = Some(o);
                 }
@@ -159,7 +177,7 @@ fn main() {
                 *b = b.min(median(t));
             }
         }
-        let [o, ro, fo] = [0, 1, 2].map(|i| last[i].take().unwrap());
+        let [o, ro, fo, _] = [0, 1, 2, 3].map(|i| last[i].take().unwrap());
         if let Some(v) = faster(peer_before, run_peer(scene)) {
             peer.insert(scene.name.clone(), v);
         }
@@ -175,6 +193,7 @@ fn main() {
             disparities: cfg.max_disparity,
             deepfly: scored(&o),
             deepfly_ms: best[0],
+            deepfly_1thread_ms: best[ONE_THREAD],
             deepfly_first_call_ms: first_ms,
             refined: scored(&ro),
             refined_ms: best[1],
@@ -196,15 +215,15 @@ fn main() {
     let mut md = String::from(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are the faster of two medians of kept-matcher runs (each setting's runs back to back, as the peer's), for both sides; the ratio is deepfly / OpenCV (default threads). \
+         Times are the faster of two medians of kept-matcher runs (each setting's runs back to back, as the peer's), for both sides; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread. \
          +refine = the optional slanted-plane stage; 4 paths = `fine_paths = 4` (full-size level of the pyramid; \
          scenes under 64 disparities run one level and are unchanged).\n\n\
-         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | 1-thread ms | ratio |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | ratio | deepfly 1-thread ms | OpenCV 1-thread ms | 1-thread ratio |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in &rows {
         md.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {} |\n",
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {:.1} | {} | {} |\n",
             r.scene,
             r.size,
             r.disparities,
@@ -221,12 +240,14 @@ fn main() {
             r.refined_ms,
             r.four_paths_ms,
             fmt(r.opencv_ms),
-            fmt(r.opencv_1thread_ms),
             fmt(r.opencv_ms.map(|o| r.deepfly_ms / o)),
+            r.deepfly_1thread_ms,
+            fmt(r.opencv_1thread_ms),
+            fmt(r.opencv_1thread_ms.map(|o| r.deepfly_1thread_ms / o)),
         ));
     }
     md.push_str(&format!(
-        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | {} | {} | | | | | | |\n\n",
+        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | {} | {} | | | | | | | | |\n\n",
         fmt(avg(&|r| Some(r.deepfly.bad1))),
         fmt(avg(&|r| Some(r.deepfly.bad2))),
         fmt(avg(&|r| Some(r.deepfly.mae))),
@@ -240,8 +261,9 @@ fn main() {
     if let Some(r) = rows.iter().find(|r| r.scene == "motorcycle_640x368") {
         let t = r.deepfly_stages_ms;
         md.push_str(&format!(
-            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (coarse level {:.1}; full size: census {:.1}, band costs {:.1}, aggregation + WTA {:.1}, post {:.1} = LR + speckles {:.1}, fill {:.1}, weighted median {:.1}; first call {:.1}); OpenCV {} ms, {} ms on one thread.\n\n",
-            r.deepfly_ms, t.coarse_ms, t.census_ms, t.cost_ms, t.aggregate_ms + t.wta_ms, t.post_ms, t.lr_speckle_ms, t.fill_ms, t.median_ms, r.deepfly_first_call_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms)
+            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (coarse level {:.1}; full size: census {:.1}, band costs {:.1}, aggregation + WTA {:.1}, post {:.1} = LR + speckles {:.1}, fill {:.1}, weighted median {:.1}; first call {:.1}; one thread {:.1}); OpenCV {} ms, {} ms on one thread; ratios {} (default threads), {} (one thread each).\n\n",
+            r.deepfly_ms, t.coarse_ms, t.census_ms, t.cost_ms, t.aggregate_ms + t.wta_ms, t.post_ms, t.lr_speckle_ms, t.fill_ms, t.median_ms, r.deepfly_first_call_ms, r.deepfly_1thread_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms),
+            fmt(r.opencv_ms.map(|o| r.deepfly_ms / o)), fmt(r.opencv_1thread_ms.map(|o| r.deepfly_1thread_ms / o))
         ));
     }
     // Peak memory of one whole `dfinfer disparity` process at 640x368x64 (VmHWM), when the
