@@ -709,8 +709,9 @@ macro_rules! row_kernel {
             let x = if FORWARD { xs } else { w - 1 - xs };
             let c = _mm256_loadu_si256(crow.get_unchecked(x).as_ptr() as *const __m256i);
             // The costs come from memory (the volume is 7.5 MB at 640x368): fetched 32 pixels
-            // ahead, a pass is 7-10 % faster (its load stalled a tenth of the kernel's time;
-            // 16 ahead was too late). A prefetch past the row's ends is harmless.
+            // ahead, the aggregation is 7-10 % faster on two threads (the load stalled a tenth
+            // of the kernel's samples; 16 ahead was too late). A prefetch past the row's ends
+            // is harmless: it never faults.
             let ahead = crow.as_ptr().wrapping_offset(if FORWARD {
                 x as isize + COST_AHEAD
             } else {
@@ -2615,8 +2616,8 @@ mod tests {
         // Whole passes (the AVX2 vertical/diagonal steps, the register-kept horizontal path
         // and its shuffles) over a random volume with offsets that jump by 0, ±1, ±2, more, and
         // beyond a band (no overlap); with all eight paths and with four; at the default
-        // penalties and at the largest P2 (190, constant: costs up to 62 + 190, where the
-        // jump saturates).
+        // penalties and at the largest P2 (190, constant), where path costs reach 62 + 190
+        // and mq + P2 can pass 255.
         let most = Penalties {
             p1: 40,
             p2: crate::sgm::MAX_P2,
