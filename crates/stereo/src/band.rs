@@ -2617,7 +2617,7 @@ mod tests {
         // and its shuffles) over a random volume with offsets that jump by 0, ±1, ±2, more, and
         // beyond a band (no overlap); with all eight paths and with four; at the default
         // penalties and at the largest P2 (190, constant), where path costs reach 62 + 190
-        // and mq + P2 can pass 255.
+        // and mq + P2 passes 255 (in several hundred steps of these passes, counted once).
         let most = Penalties {
             p1: 40,
             p2: crate::sgm::MAX_P2,

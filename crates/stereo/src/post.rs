@@ -2097,9 +2097,21 @@ mod tests {
     }
 
     /// The looked-up weights (AVX-512 where the CPU has it, and the scalar tail) against the
-    /// formula, for every pair of intensities, in rows whose length is not a multiple of 32.
+    /// formula, for every pair of intensities, in rows whose length is not a multiple of 32;
+    /// and the formula itself, 65535 / (1 + (ΔI/σ)²) truncated, at values worked by hand.
     #[test]
     fn pair_weights_are_the_formula() {
+        // σ 20: ΔI 0 → 65535; 20 → 65535/2 = 32767.5; 40 → 65535/5 = 13107; 255 → t = 12.75,
+        // 65535 / 163.5625 = 400.67. σ 3.5: ΔI 7 → t = 2, 13107.
+        for (a, b, sigma, want) in [
+            (9, 9, 20.0, 65535),
+            (30, 10, 20.0, 32767),
+            (0, 40, 20.0, 13107),
+            (255, 0, 20.0, 400),
+            (100, 107, 3.5, 13107),
+        ] {
+            assert_eq!(wm_weight(a, b, sigma), want, "{a}, {b}, σ {sigma}");
+        }
         for sigma in [20.0f32, 3.5, 0.0] {
             let lut = WeightLut::new(sigma);
             for a in 0..=255u8 {
