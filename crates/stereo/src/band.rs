@@ -570,7 +570,9 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
 /// The horizontal path keeps the previous pixel's costs in a register: reloading them from
 /// memory right after storing them, one byte off, would stall on every pixel (the store
 /// cannot be forwarded to a load it only partly covers). Band shifts of up to ±2 between
-/// neighbours are register shuffles.
+/// neighbours are register shuffles: with VBMI one two-source byte permute a window, from a
+/// table of indices, where a lane swap and a byte align each were picked by a jump table
+/// (with the two-instruction byte pairs below, the aggregation 5-8 % faster, by turns).
 ///
 /// Each step's P2 comes from the image's [`P2Maps`] (`p2`: the vertical, two diagonal and
 /// horizontal rows for this row and pass, indexed by column) and the jump `min L(q) + P2` is
@@ -578,7 +580,7 @@ fn sum4(a: &[u8; STATE], b: &[u8; STATE], c: &[u8; STATE], d: &[u8; STATE], out:
 /// lookups or scalar saturation (about 15 % fewer instructions a pixel; the portable path
 /// still looks P2 up from the image, and the tests hold the two equal).
 macro_rules! row_kernel {
-    ($(#[$attr:meta])* $name:ident, $wide:expr) => {
+    ($(#[$attr:meta])* $name:ident, $wide:expr, $vbmi:expr) => {
         $(#[$attr])*
         #[cfg(target_arch = "x86_64")]
         #[allow(clippy::too_many_arguments)]
@@ -595,6 +597,8 @@ macro_rules! row_kernel {
         ) {
             /// The sums widened and added in AVX-512 registers.
             const WIDE: bool = $wide;
+            /// The horizontal path's shifted windows as byte permutes (AVX-512 VBMI).
+            const VBMI: bool = $vbmi;
     use std::arch::x86_64::*;
     const { assert!(K == 32) };
     let w = crow.len();
@@ -618,18 +622,21 @@ macro_rules! row_kernel {
     // SAFETY (whole block): every index below is < w, the length of every slice (asserted);
     // state loads stay inside STATE bytes (shifts up to NEAR; larger ones read `far` at
     // 2K + s − 1 ..= 2K + s + K + 1 for |s| <= K, inside 5K, or `big_row`), cost loads are
-    // the K bytes of a cell, the sums are 32 u16 at x · K of `orow` (w · K long); AVX2 is
-    // enabled here and checked by the caller.
+    // the K bytes of a cell, the sums are 32 u16 at x · K of `orow` (w · K long), permute
+    // indices are rows t + 3 of `SHIFT_INDEX` for |t| <= 3; AVX2 (and what the kernel's
+    // name says) is enabled here and checked by the caller.
     unsafe {
         let big = _mm256_set1_epi8(-1);
         let p1v = _mm256_set1_epi8(p1 as i8);
         // The 16 byte minima of v's halves as 8 words, each the lesser of a pair of them,
         // for PHMINPOSUW: two steps deep where a half-register shift and a widening were
         // three (the horizontal path waits on this minimum every pixel: a pass about 5 %
-        // faster, by turns).
+        // faster, by turns). The byte minimum of r and r shifted down a byte per word holds
+        // the pair's minimum in the low byte and min(high, 0) = 0 in the high one: the word
+        // itself, in two instructions where a mask, a shift and a word minimum were three.
         let byte_pairs = |v: __m256i| -> __m128i {
             let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
-            _mm_min_epu16(_mm_and_si128(r, _mm_set1_epi16(0xFF)), _mm_srli_epi16::<8>(r))
+            _mm_min_epu8(r, _mm_srli_epi16::<8>(r))
         };
         // The minimum of `v` in every byte (the state keeps the low four).
         let hmin4 = |v: __m256i| -> __m128i { _mm_broadcastb_epi8(_mm_minpos_epu16(byte_pairs(v))) };
@@ -790,7 +797,17 @@ macro_rules! row_kernel {
             } else {
                 let xp = if FORWARD { x - 1 } else { x + 1 };
                 let s = ox - *o.get_unchecked(xp) as i32;
-                let (lo, mid, hi) = if (-2..=2).contains(&s) {
+                let (lo, mid, hi) = if VBMI && (-2..=2).contains(&s) {
+                    let by = |t: i32| {
+                        let ix = SHIFT_INDEX.as_ptr().add((t + 3) as usize) as *const __m256i;
+                        _mm256_permutex2var_epi8(prev_h, _mm256_loadu_si256(ix), big)
+                    };
+                    if s == 0 {
+                        (by(-1), prev_h, by(1))
+                    } else {
+                        (by(s - 1), by(s), by(s + 1))
+                    }
+                } else if (-2..=2).contains(&s) {
                     (
                         shifted(prev_h, s - 1),
                         shifted(prev_h, s),
@@ -865,6 +882,7 @@ row_kernel!(
     /// The row kernel with AVX2 (see [`row_kernel`]).
     #[target_feature(enable = "avx2")]
     row_avx2,
+    false,
     false
 );
 row_kernel!(
@@ -872,8 +890,37 @@ row_kernel!(
     /// widening of 32 lanes per path, not two halves and an extract: the pass 7 % faster).
     #[target_feature(enable = "avx2,avx512f,avx512bw")]
     row_avx512,
+    true,
+    false
+);
+row_kernel!(
+    /// [`row_avx512`] with the horizontal path's shifted windows made by byte permutes.
+    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vbmi")]
+    row_vbmi,
+    true,
     true
 );
+
+/// Byte permute indices for `row_vbmi`: entry t + 3 takes byte k + t of the first source
+/// for 0 <= k + t < K, else byte 0 of the second (BIG).
+const SHIFT_INDEX: [[u8; K]; 7] = {
+    let mut t = [[0u8; K]; 7];
+    let mut i = 0;
+    while i < 7 {
+        let mut k = 0;
+        while k < K {
+            let j = k as i32 + i as i32 - 3;
+            t[i][k] = if j >= 0 && j < K as i32 {
+                j as u8
+            } else {
+                K as u8
+            };
+            k += 1;
+        }
+        i += 1;
+    }
+    t
+};
 
 /// Per column x of a row: the band shifts of the vertical step and of the diagonal steps
 /// from x − 1 and x + 1 (`o(x) − o'(x)`, `o(x) − o'(x − 1)`, `o(x) − o'(x + 1)`, `o'` the
@@ -1224,10 +1271,10 @@ fn pass_row_body(
                 }
             };
         }
-        let row = if kernel == Kernel::Avx512 {
-            pick!(row_avx512)
-        } else {
-            pick!(row_avx2)
+        let row = match kernel {
+            Kernel::Vbmi => pick!(row_vbmi),
+            Kernel::Avx512 => pick!(row_avx512),
+            _ => pick!(row_avx2),
         };
         // SAFETY: only with the features of the kernel, which the CPU reports.
         let shifts = &mut st.shifts[..w];
@@ -2124,9 +2171,10 @@ impl RightWindow512 {
 }
 
 /// The SIMD level of the pass rows and the WTA: portable code; AVX2 ([`row_avx2`], the WTA's
-/// band as 32 u16 lanes in two registers); or AVX-512 F/BW/VL on top of AVX2
-/// ([`row_avx512`] with its sums in AVX-512 registers, [`wta_row_avx512`] with the band in
-/// one register).
+/// band as 32 u16 lanes in two registers); AVX-512 F/BW/VL on top of AVX2 ([`row_avx512`]
+/// with its sums in AVX-512 registers, [`wta_row_avx512`] with the band in one register); or
+/// that with VBMI as well ([`row_vbmi`]: the horizontal path's windows by byte permutes; the
+/// same WTA).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Kernel {
     Portable,
@@ -2134,6 +2182,8 @@ enum Kernel {
     Avx2,
     #[cfg(target_arch = "x86_64")]
     Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Vbmi,
 }
 
 impl Kernel {
@@ -2143,6 +2193,9 @@ impl Kernel {
         {
             use std::arch::is_x86_feature_detected as has;
             if has!("avx2") && has!("avx512f") && has!("avx512bw") && has!("avx512vl") {
+                if has!("avx512vbmi") {
+                    return Kernel::Vbmi;
+                }
                 return Kernel::Avx512;
             }
             if has!("avx2") {
@@ -2162,8 +2215,11 @@ impl Kernel {
             if std::arch::is_x86_feature_detected!("avx2") {
                 v.push(Kernel::Avx2);
             }
-            if Kernel::detect() == Kernel::Avx512 {
+            if matches!(Kernel::detect(), Kernel::Avx512 | Kernel::Vbmi) {
                 v.push(Kernel::Avx512);
+            }
+            if Kernel::detect() == Kernel::Vbmi {
+                v.push(Kernel::Vbmi);
             }
         }
         v
@@ -2201,7 +2257,7 @@ fn wta_row_with(
     mrow: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if kernel == Kernel::Avx512 {
+    if matches!(kernel, Kernel::Avx512 | Kernel::Vbmi) {
         // SAFETY: only with AVX-512 F/BW/VL, which the CPU reports.
         unsafe { wta_row_avx512(f, b, off, d_count, uniqueness, lrow, rrow, mrow) };
         return;
@@ -2239,7 +2295,9 @@ fn wta_row_with(
         let at = x + 1 - o;
         let (best, bk, second) = match kernel {
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 => unreachable!("wta_row_avx512 does the whole row (above)"),
+            Kernel::Avx512 | Kernel::Vbmi => {
+                unreachable!("wta_row_avx512 does the whole row (above)")
+            }
             // SAFETY (all three calls): only with AVX2, which the CPU reports.
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx2 => unsafe {
@@ -2276,7 +2334,7 @@ fn wta_row_with(
     #[cfg(target_arch = "x86_64")]
     match kernel {
         Kernel::Avx2 => unsafe { win.flush(&mut best_r, &mut d_r) },
-        Kernel::Avx512 | Kernel::Portable => {}
+        Kernel::Avx512 | Kernel::Vbmi | Kernel::Portable => {}
     }
     for (r, &d) in rrow.iter_mut().zip(&d_r[K..]) {
         *r = if d == u16::MAX { NONE } else { d as f32 };
@@ -2602,7 +2660,7 @@ mod tests {
                     match k {
                         Kernel::Avx2 => wta_pixel_avx2(&f, &g, valid, &mut sb),
                         // (Whole rows only: `simd_wta_rows_equal_the_portable_ones`.)
-                        Kernel::Avx512 => continue,
+                        Kernel::Avx512 | Kernel::Vbmi => continue,
                         Kernel::Portable => unreachable!(),
                     }
                 };
