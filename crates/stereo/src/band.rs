@@ -1926,6 +1926,7 @@ unsafe fn wta_row_avx512(
                             _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane),
                         );
                         // The window sees the sums with the outside lanes all ones.
+                        // (x + 1 − o + K <= w + K: both rows' length.)
                         win.place(x + 1 - o, &mut best_r, &mut d_r);
                         win.update(_mm512_mask_mov_epi16(ones, inside, v), o);
                         key
@@ -2085,24 +2086,36 @@ impl RightWindow512 {
     }
 
     /// Moves the window to start at column `at` ([`RightWindow::place`]).
+    ///
+    /// # Safety
+    /// `at + K <= best_r.len()` and `d_r.len() == best_r.len()`: the slide's loads and
+    /// stores go unchecked (four bounds checks a pixel, with the slices' lengths reloaded
+    /// from the stack; without them the WTA rows 2-3 % faster in a microbenchmark).
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     #[inline]
-    fn place(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
+    unsafe fn place(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
         use std::arch::x86_64::*;
+        debug_assert!(at + K <= best_r.len() && d_r.len() == best_r.len());
         if self.open && at == self.at {
             return;
         }
         if self.open && at == self.at + 1 {
             // Column `self.at` is final; everything moves down one slot and the column
             // entering at the top brings what memory holds for it.
-            best_r[self.at] = _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.c)) as u16;
-            d_r[self.at] = _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.d)) as u16;
             let top = at + K - 1;
-            // SAFETY: a load of the 32-lane table.
-            let down = unsafe { _mm512_loadu_si512(DOWN.as_ptr() as *const _) };
-            let entering = |v: u16| _mm512_zextsi128_si512(_mm_cvtsi32_si128(v as i32));
-            self.c = _mm512_permutex2var_epi16(self.c, down, entering(best_r[top]));
-            self.d = _mm512_permutex2var_epi16(self.d, down, entering(d_r[top]));
+            // SAFETY: self.at < top < at + K <= both lengths (the caller's promise); a load
+            // of the 32-lane table.
+            unsafe {
+                *best_r.get_unchecked_mut(self.at) =
+                    _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.c)) as u16;
+                *d_r.get_unchecked_mut(self.at) =
+                    _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.d)) as u16;
+                let down = _mm512_loadu_si512(DOWN.as_ptr() as *const _);
+                let entering = |v: u16| _mm512_zextsi128_si512(_mm_cvtsi32_si128(v as i32));
+                self.c =
+                    _mm512_permutex2var_epi16(self.c, down, entering(*best_r.get_unchecked(top)));
+                self.d = _mm512_permutex2var_epi16(self.d, down, entering(*d_r.get_unchecked(top)));
+            }
             self.at = at;
             return;
         }
