@@ -144,6 +144,7 @@ pub struct Timings {
     pub median_ms: f64,
     /// The half-resolution match (coarse to fine only; 0 otherwise).
     pub coarse_ms: f64,
+    /// The whole call of [`Matcher::run`], its input checks (sizes, texture) included.
     pub total_ms: f64,
 }
 
@@ -360,10 +361,15 @@ impl Matcher {
         // Called from outside rayon's pool, the whole match moves into it once: each of the
         // stages' parallel loops would otherwise hand its work to the pool and block until
         // woken (a futex round trip, and the workers' sleep, per loop).
-        if rayon::current_thread_index().is_none() {
-            return rayon::scope(|_| self.run_in_pool(left, right));
-        }
-        self.run_in_pool(left, right)
+        let t0 = Instant::now();
+        let mut out = if rayon::current_thread_index().is_none() {
+            rayon::scope(|_| self.run_in_pool(left, right))
+        } else {
+            self.run_in_pool(left, right)
+        }?;
+        // The whole call: the input checks and the move into the pool as well.
+        out.timings.total_ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok(out)
     }
 
     fn run_in_pool(
