@@ -2147,6 +2147,39 @@ impl RightWindow512 {
             self.at = at;
             return;
         }
+        let s = at as isize - self.at as isize;
+        if self.open && s.unsigned_abs() < K {
+            // A move by fewer than K slots stays in the registers: the leaving columns are
+            // written back by a masked store, and each slot that stays takes its value by a
+            // masked lane permute over what memory holds for the new window (right for the
+            // entering columns). A flush and a reload instead made the reload wait on the
+            // flush's stores, which overlap it and cannot be forwarded (7 % of the kernel's
+            // samples sat right after it; the aggregation 1.5-2 % faster without, by turns).
+            let s = s as i32;
+            let (keep, leave) = if s > 0 {
+                (u32::MAX >> s, u32::MAX >> (K as i32 - s))
+            } else {
+                (u32::MAX << -s, u32::MAX << (K as i32 + s))
+            };
+            // SAFETY: the window's old and new places, self.at and at, each + K <= both
+            // lengths (the caller's promise, at every call); a load of the lane table.
+            unsafe {
+                let lane = _mm512_loadu_si512(LANES.as_ptr() as *const _);
+                // (The permute reads the index's low five bits: j + s modulo K.)
+                let idx = _mm512_add_epi16(lane, _mm512_set1_epi16(s as i16));
+                let (bo, dp) = (best_r.as_mut_ptr(), d_r.as_mut_ptr());
+                _mm512_mask_storeu_epi16(bo.add(self.at) as *mut i16, leave, self.c);
+                _mm512_mask_storeu_epi16(dp.add(self.at) as *mut i16, leave, self.d);
+                let (mc, md) = (
+                    _mm512_loadu_si512(bo.add(at) as *const _),
+                    _mm512_loadu_si512(dp.add(at) as *const _),
+                );
+                self.c = _mm512_mask_permutexvar_epi16(mc, keep, idx, self.c);
+                self.d = _mm512_mask_permutexvar_epi16(md, keep, idx, self.d);
+            }
+            self.at = at;
+            return;
+        }
         // By value: a window whose address escaped would live in memory, and its masked
         // updates would then be masked stores, which the next pixel's loads cannot forward
         // from (a stall per pixel).
