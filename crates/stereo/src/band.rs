@@ -1207,7 +1207,7 @@ impl PassState {
     /// aggregation 6 % faster on one thread and on two (medians of 12 rounds by turns, a
     /// quiet hour), 7-11 % in a busy one (same bits).
     fn row_before(&mut self, input: &PassInput, p2: &P2Maps, out: &mut [u16], next: &[u16]) {
-        assert!(next.len() >= out.len().min(input.dims.w * K));
+        assert!(next.len() >= input.dims.w * K);
         pass_row(self, input, p2, out, false, Some(next))
     }
 
