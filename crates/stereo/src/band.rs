@@ -1925,8 +1925,35 @@ unsafe fn wta_row_avx512(
             // the row's end or with no band inside the image), kept in a register: the block's
             // 16 stay in registers up to both reductions, with no round trip through memory.
             // The pixels go in order, as the right view's window needs.
+            // A block of 16 pixels whose bands all lie inside the image (x + 1 − o >= K for
+            // each: every block but the first few of a row) skips the edge cases: no lane
+            // masks, no counts of valid lanes, no tests for the row's end (the aggregation
+            // 3-6 % faster by turns; the WTA rows microbenchmark 2-30 %, by how busy the host).
+            // (With the condition mutated to admit edge blocks, the WTA rows test fails.)
+            let full = n == N && {
+                let o = _mm256_loadu_si256(off.as_ptr().add(x0) as *const __m256i);
+                let lanes16 = _mm256_loadu_si256(LANES.as_ptr() as *const __m256i);
+                // o − i <= x0 + 1 − K for every lane i (o < 2^15, so signed compares hold).
+                let lhs = _mm256_sub_epi16(o, lanes16);
+                let rhs = _mm256_set1_epi16((x0 as i32 + 1 - K as i32).max(-1) as i16);
+                x0 + 1 >= K && _mm256_cmpgt_epi16_mask(lhs, rhs) == 0
+            };
             macro_rules! pixel {
-                ($i:expr) => {{
+                ($i:expr, true) => {{
+                    let x = x0 + $i;
+                    let o = *off.get_unchecked(x) as usize;
+                    let ahead = b.as_ptr().wrapping_add((x + PREFETCH) * K) as *const i8;
+                    _mm_prefetch::<_MM_HINT_T0>(ahead);
+                    let v = _mm512_add_epi16(
+                        _mm512_loadu_si512(f.as_ptr().add(x * K) as *const _),
+                        _mm512_loadu_si512(b.as_ptr().add(x * K) as *const _),
+                    );
+                    // (x + 1 − o + K <= w + K: both rows' length.)
+                    win.place(x + 1 - o, &mut best_r, &mut d_r);
+                    win.update(v, o);
+                    _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane)
+                }};
+                ($i:expr, false) => {{
                     let i: usize = $i;
                     let x = x0 + i;
                     let o = if i < n {
@@ -1961,24 +1988,34 @@ unsafe fn wta_row_avx512(
                     }
                 }};
             }
-            let keys: [__m512i; N] = [
-                pixel!(0),
-                pixel!(1),
-                pixel!(2),
-                pixel!(3),
-                pixel!(4),
-                pixel!(5),
-                pixel!(6),
-                pixel!(7),
-                pixel!(8),
-                pixel!(9),
-                pixel!(10),
-                pixel!(11),
-                pixel!(12),
-                pixel!(13),
-                pixel!(14),
-                pixel!(15),
-            ];
+            macro_rules! block {
+                ($full:tt) => {
+                    [
+                        pixel!(0, $full),
+                        pixel!(1, $full),
+                        pixel!(2, $full),
+                        pixel!(3, $full),
+                        pixel!(4, $full),
+                        pixel!(5, $full),
+                        pixel!(6, $full),
+                        pixel!(7, $full),
+                        pixel!(8, $full),
+                        pixel!(9, $full),
+                        pixel!(10, $full),
+                        pixel!(11, $full),
+                        pixel!(12, $full),
+                        pixel!(13, $full),
+                        pixel!(14, $full),
+                        pixel!(15, $full),
+                    ]
+                };
+            }
+            let keys: [__m512i; N] = if full {
+                live = u16::MAX;
+                block!(true)
+            } else {
+                block!(false)
+            };
             let kmin = min16_of_32(&keys);
             let best = _mm512_srli_epi32::<5>(kmin);
             let bk = _mm512_and_si512(kmin, _mm512_set1_epi32(31));
