@@ -1930,13 +1930,14 @@ unsafe fn wta_row_avx512(
             // masks, no counts of valid lanes, no tests for the row's end (the aggregation
             // 3-6 % faster by turns; the WTA rows microbenchmark 2-30 %, by how busy the host).
             // (With the condition mutated to admit edge blocks, the WTA rows test fails.)
-            let full = n == N && {
+            let full = n == N && x0 + 1 >= K && {
                 let o = _mm256_loadu_si256(off.as_ptr().add(x0) as *const __m256i);
                 let lanes16 = _mm256_loadu_si256(LANES.as_ptr() as *const __m256i);
-                // o − i <= x0 + 1 − K for every lane i (o < 2^15, so signed compares hold).
+                // o − i <= x0 + 1 − K for every lane i (o < 2^15, so signed compares hold; a
+                // bound clamped to i16 only makes the test stricter).
                 let lhs = _mm256_sub_epi16(o, lanes16);
-                let rhs = _mm256_set1_epi16((x0 as i32 + 1 - K as i32).max(-1) as i16);
-                x0 + 1 >= K && _mm256_cmpgt_epi16_mask(lhs, rhs) == 0
+                let rhs = _mm256_set1_epi16((x0 + 1 - K).min(i16::MAX as usize) as i16);
+                _mm256_cmpgt_epi16_mask(lhs, rhs) == 0
             };
             macro_rules! pixel {
                 ($i:expr, true) => {{
