@@ -1,9 +1,9 @@
 //! `make bench`: deepfly-stereo on every scene of ../shared/stereo, with OpenCV's StereoSGBM
-//! (SGBM_3WAY, bench/stereo_opencv.py) on the same scenes in the same run (interleaved per
-//! scene, the faster of a run before and after ours), both scored by the
-//! same code (deepfly_stereo::eval). Medians of BENCH_RUNS runs (default 5); deepfly's time is
-//! likewise the faster of two such medians. Writes
-//! target/bench/stereo.json and target/bench/stereo.md.
+//! (SGBM_3WAY, bench/stereo_opencv.py) on the same scenes in the same run, both scored by the
+//! same code (deepfly_stereo::eval). Per scene, BENCH_ROUNDS rounds (default 3) alternate
+//! between the two: the peer, then deepfly and the peer again in each round; each side's time
+//! is the fastest of its medians of BENCH_RUNS runs (default 5) — the peer's BENCH_ROUNDS + 1,
+//! deepfly's BENCH_ROUNDS. Writes target/bench/stereo.json and target/bench/stereo.md.
 
 use deepfly_core::disparity::read_pfm;
 use deepfly_stereo::eval::{Scene, Scores, scenes_in, score};
@@ -52,6 +52,11 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(5);
+    let rounds: usize = std::env::var("BENCH_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3)
+        .max(1);
     let scenes: Vec<Scene> = scenes_in(&shared)
         .iter()
         .map(|d| Scene::load(d).unwrap())
@@ -65,9 +70,12 @@ fn main() {
         peer_dir.display().to_string(),
         runs.to_string(),
     ];
-    // The peer runs per scene right before and right after deepfly's runs on that scene and
-    // keeps the faster of its two medians: on this shared machine the load drifts over seconds,
-    // and interleaving keeps both sides under the same conditions.
+    // The peer runs per scene before and after each round of deepfly's runs on that scene, and
+    // each side keeps its fastest median: on this shared machine the load drifts over seconds
+    // (the host's second vCPU comes and goes), and alternating keeps both sides under the same
+    // conditions; with one round each (the peer before and after), a side that met a busy
+    // spell in its only window missed the quiet one the other side met (ratios 0.41-0.77 in
+    // ten runs of the same code).
     let run_peer = |scene: &Scene| -> Option<serde_json::Value> {
         let mut a = args.clone();
         a.push(format!(
@@ -123,7 +131,7 @@ fn main() {
         if let Ok(j) = std::env::var("BENCH_SGM") {
             cfg = cfg.with_overrides(&j).expect("BENCH_SGM");
         }
-        let peer_before = run_peer(scene);
+        let mut peer_best = run_peer(scene);
         // One matcher per setting, as a flight loop keeps one: a warm-up call, then timed
         // runs. The default beside the options (the refinement stage, so that it can earn its
         // place; four paths at full size). Each setting's runs follow one another, as the
@@ -131,7 +139,8 @@ fn main() {
         // settings' working memory (three matchers' ~90 MB against a 32 MB L3), which the
         // peer's runs never do. Two groups of runs, the faster of their medians: the same
         // statistic as the peer's (the faster of its medians before and after ours), and the
-        // settings still see the same load within a few hundred milliseconds.
+        // settings still see the same load within a few hundred milliseconds; one group of
+        // runs a round, between two runs of the peer.
         let settings = [
             cfg,
             SgmConfig {
@@ -159,7 +168,7 @@ fn main() {
             .unwrap();
         let mut best = [f64::MAX; 4];
         let mut last: Vec<Option<StereoOutput>> = vec![None, None, None, None];
-        for _ in 0..2 {
+        for _ in 0..rounds {
             let mut times: [Vec<f64>; 4] = Default::default();
             for (i, m) in matchers.iter_mut().enumerate() {
                 for _ in 0..runs {
@@ -176,9 +185,10 @@ fn main() {
             for (b, t) in best.iter_mut().zip(times) {
                 *b = b.min(median(t));
             }
+            peer_best = faster(peer_best, run_peer(scene));
         }
         let [o, ro, fo, _] = [0, 1, 2, 3].map(|i| last[i].take().unwrap());
-        if let Some(v) = faster(peer_before, run_peer(scene)) {
+        if let Some(v) = peer_best {
             peer.insert(scene.name.clone(), v);
         }
         let scored = |o: &StereoOutput| score(&o.disparity.data, &scene.gt, &scene.mask);
@@ -212,14 +222,15 @@ fn main() {
         v.map(|v| v.iter().sum::<f64>() / n)
     };
     let fmt = |v: Option<f64>| v.map_or("n/a".into(), |v| format!("{v:.2}"));
-    let mut md = String::from(
+    let mut md = format!(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are the faster of two medians of kept-matcher runs (each setting's runs back to back, as the peer's), for both sides; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread. \
+         Times are medians of kept-matcher runs (each setting's runs back to back, as the peer's), the fastest of {rounds} such medians for deepfly and of {} for the peer, the two alternating; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread. \
          +refine = the optional slanted-plane stage; 4 paths = `fine_paths = 4` (full-size level of the pyramid; \
          scenes under 64 disparities run one level and are unchanged).\n\n\
          | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | ratio | deepfly 1-thread ms | OpenCV 1-thread ms | 1-thread ratio |\n\
          |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        rounds + 1
     );
     for r in &rows {
         md.push_str(&format!(
