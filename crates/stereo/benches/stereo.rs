@@ -1,9 +1,11 @@
 //! `make bench`: deepfly-stereo on every scene of ../shared/stereo, with OpenCV's StereoSGBM
 //! (SGBM_3WAY, bench/stereo_opencv.py) on the same scenes in the same run, both scored by the
-//! same code (deepfly_stereo::eval). Per scene, BENCH_ROUNDS rounds (default 3) alternate
+//! same code (deepfly_stereo::eval). Per scene, BENCH_ROUNDS rounds (default 5) alternate
 //! between the two: the peer, then deepfly and the peer again in each round; each side's time
 //! is the fastest of its medians of BENCH_RUNS runs (default 5) — the peer's BENCH_ROUNDS + 1,
-//! deepfly's BENCH_ROUNDS. Writes target/bench/stereo.json and target/bench/stereo.md.
+//! deepfly's BENCH_ROUNDS — and the paired ratio is the median over rounds of deepfly's
+//! median against the faster of the peer's right before and right after it. Writes
+//! target/bench/stereo.json and target/bench/stereo.md.
 
 use deepfly_core::disparity::read_pfm;
 use deepfly_stereo::eval::{Scene, Scores, scenes_in, score};
@@ -36,6 +38,13 @@ struct Row {
     four_paths: Scores,
     four_paths_ms: f64,
     deepfly_stages_ms: Timings,
+    /// The median over rounds of deepfly's median in a round against the faster of the peer's
+    /// medians right before and right after that round (default threads), so that each ratio
+    /// compares runs a second or two apart: a busy spell of the host that falls on one side
+    /// only moves one round's ratio, not the result.
+    paired_ratio: Option<f64>,
+    /// [`Row::paired_ratio`] on one thread each.
+    paired_ratio_1thread: Option<f64>,
     opencv: Option<Scores>,
     opencv_filled: Option<Scores>,
     opencv_ms: Option<f64>,
@@ -55,7 +64,7 @@ fn main() {
     let rounds: usize = std::env::var("BENCH_ROUNDS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(3)
+        .unwrap_or(5)
         .max(1);
     let scenes: Vec<Scene> = scenes_in(&shared)
         .iter()
@@ -131,16 +140,18 @@ fn main() {
         if let Ok(j) = std::env::var("BENCH_SGM") {
             cfg = cfg.with_overrides(&j).expect("BENCH_SGM");
         }
-        let mut peer_best = run_peer(scene);
+        let mut peer_prev = run_peer(scene);
+        let mut peer_best = peer_prev.clone();
+        // Per round, deepfly against the peer beside it (default threads, one thread).
+        let mut paired: [Vec<f64>; 2] = Default::default();
         // One matcher per setting, as a flight loop keeps one: a warm-up call, then timed
         // runs. The default beside the options (the refinement stage, so that it can earn its
         // place; four paths at full size). Each setting's runs follow one another, as the
         // peer's do in its process: interleaved, each run found the caches filled by the other
         // settings' working memory (three matchers' ~90 MB against a 32 MB L3), which the
-        // peer's runs never do. Two groups of runs, the faster of their medians: the same
-        // statistic as the peer's (the faster of its medians before and after ours), and the
-        // settings still see the same load within a few hundred milliseconds; one group of
-        // runs a round, between two runs of the peer.
+        // peer's runs never do. One group of runs a round, between two runs of the peer; the
+        // fastest of the rounds' medians, the same statistic as the peer's, and the settings
+        // still see the same load within a few hundred milliseconds.
         let settings = [
             cfg,
             SgmConfig {
@@ -182,11 +193,26 @@ fn main() {
                     last[i] = Some(o);
                 }
             }
-            for (b, t) in best.iter_mut().zip(times) {
-                *b = b.min(median(t));
+            let med = times.map(median);
+            for (b, m) in best.iter_mut().zip(med) {
+                *b = b.min(m);
             }
-            peer_best = faster(peer_best, run_peer(scene));
+            let peer_next = run_peer(scene);
+            if let Some(p) = faster(peer_prev, peer_next.clone()) {
+                for (r, (k, i)) in paired
+                    .iter_mut()
+                    .zip([("ms", 0), ("ms_1thread", ONE_THREAD)])
+                {
+                    if let Some(t) = p[k].as_f64() {
+                        r.push(med[i] / t);
+                    }
+                }
+            }
+            peer_best = faster(peer_best, peer_next.clone());
+            peer_prev = peer_next;
         }
+        let [paired_ratio, paired_ratio_1thread] =
+            paired.map(|r| (!r.is_empty()).then(|| median(r)));
         let [o, ro, fo, _] = [0, 1, 2, 3].map(|i| last[i].take().unwrap());
         if let Some(v) = peer_best {
             peer.insert(scene.name.clone(), v);
@@ -210,6 +236,8 @@ fn main() {
             four_paths: scored(&fo),
             four_paths_ms: best[2],
             deepfly_stages_ms: o.timings,
+            paired_ratio,
+            paired_ratio_1thread,
             opencv: peer_score(""),
             opencv_filled: peer_score("_filled"),
             opencv_ms: p.and_then(|v| v["ms"].as_f64()),
@@ -225,16 +253,16 @@ fn main() {
     let mut md = format!(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are medians of kept-matcher runs (each setting's runs back to back, as the peer's), the fastest of {rounds} such medians for deepfly and of {} for the peer, the two alternating; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread. \
+         Times are medians of kept-matcher runs (each setting's runs back to back, as the peer's), the fastest of {rounds} such medians for deepfly and of {} for the peer, the two alternating; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread; the paired ratios are the medians over the rounds of each round's deepfly median against the faster of the peer's right before and after it (runs a second or two apart). \
          +refine = the optional slanted-plane stage; 4 paths = `fine_paths = 4` (full-size level of the pyramid; \
          scenes under 64 disparities run one level and are unchanged).\n\n\
-         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | ratio | deepfly 1-thread ms | OpenCV 1-thread ms | 1-thread ratio |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+         | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | ratio | deepfly 1-thread ms | OpenCV 1-thread ms | 1-thread ratio | paired ratio | 1-thread paired |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         rounds + 1
     );
     for r in &rows {
         md.push_str(&format!(
-            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {:.1} | {} | {} |\n",
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {:.1} | {} | {} | {} | {} |\n",
             r.scene,
             r.size,
             r.disparities,
@@ -255,10 +283,12 @@ fn main() {
             r.deepfly_1thread_ms,
             fmt(r.opencv_1thread_ms),
             fmt(r.opencv_1thread_ms.map(|o| r.deepfly_1thread_ms / o)),
+            fmt(r.paired_ratio),
+            fmt(r.paired_ratio_1thread),
         ));
     }
     md.push_str(&format!(
-        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | {} | {} | | | | | | | | |\n\n",
+        "| **average** | | | {} | {} | {} | {} | {} | {} | {} | {} | {} | | | | | | | | | | |\n\n",
         fmt(avg(&|r| Some(r.deepfly.bad1))),
         fmt(avg(&|r| Some(r.deepfly.bad2))),
         fmt(avg(&|r| Some(r.deepfly.mae))),
@@ -272,9 +302,10 @@ fn main() {
     if let Some(r) = rows.iter().find(|r| r.scene == "motorcycle_640x368") {
         let t = r.deepfly_stages_ms;
         md.push_str(&format!(
-            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (coarse level {:.1}; full size: census {:.1}, band costs {:.1}, aggregation + WTA {:.1}, post {:.1} = LR + speckles {:.1}, fill {:.1}, weighted median {:.1}; first call {:.1}; one thread {:.1}); OpenCV {} ms, {} ms on one thread; ratios {} (default threads), {} (one thread each).\n\n",
+            "640x368, 64 disparities (motorcycle_640x368): deepfly {:.1} ms (coarse level {:.1}; full size: census {:.1}, band costs {:.1}, aggregation + WTA {:.1}, post {:.1} = LR + speckles {:.1}, fill {:.1}, weighted median {:.1}; first call {:.1}; one thread {:.1}); OpenCV {} ms, {} ms on one thread; ratios {} (default threads), {} (one thread each); paired ratios {} and {}.\n\n",
             r.deepfly_ms, t.coarse_ms, t.census_ms, t.cost_ms, t.aggregate_ms + t.wta_ms, t.post_ms, t.lr_speckle_ms, t.fill_ms, t.median_ms, r.deepfly_first_call_ms, r.deepfly_1thread_ms, fmt(r.opencv_ms), fmt(r.opencv_1thread_ms),
-            fmt(r.opencv_ms.map(|o| r.deepfly_ms / o)), fmt(r.opencv_1thread_ms.map(|o| r.deepfly_1thread_ms / o))
+            fmt(r.opencv_ms.map(|o| r.deepfly_ms / o)), fmt(r.opencv_1thread_ms.map(|o| r.deepfly_1thread_ms / o)),
+            fmt(r.paired_ratio), fmt(r.paired_ratio_1thread)
         ));
     }
     // Peak memory of one whole `dfinfer disparity` process at 640x368x64 (VmHWM), when the
