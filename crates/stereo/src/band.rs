@@ -639,8 +639,12 @@ macro_rules! row_kernel {
             let r = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
             _mm_min_epu8(r, _mm_srli_epi16::<8>(r))
         };
-        // The minimum of `v` in every byte (the state keeps the low four).
-        let hmin4 = |v: __m256i| -> __m128i { _mm_broadcastb_epi8(_mm_minpos_epu16(byte_pairs(v))) };
+        // The minimum of `v` in the low byte (the state keeps the low four bytes); in every
+        // byte without AVX-512, whose state reads broadcast a dword (see `splat4`).
+        let hmin4 = |v: __m256i| -> __m128i {
+            let m = _mm_minpos_epu16(byte_pairs(v));
+            if WIDE { m } else { _mm_broadcastb_epi8(m) }
+        };
         // The step from the three windows of the previous state (band index k − 1, k, k + 1)
         // with cost `c`, the previous minimum `mq` and P2 `p2` (both in every lane):
         // C + min(L, L± + P1, mq + P2) − mq as C + min(min(L, L± + P1) − mq, P2). The same
@@ -659,8 +663,17 @@ macro_rules! row_kernel {
             _mm256_broadcastb_epi8(_mm_minpos_epu16(byte_pairs(v)))
         };
         let splat = |b: *const u8| _mm256_set1_epi8(*b as i8);
-        // A state's minimum (four equal bytes at `m`) in every lane.
-        let splat4 = |m: *const u8| _mm256_set1_epi32((m as *const i32).read_unaligned());
+        // A state's minimum (the byte at `m`; without AVX-512 four equal bytes there) in every
+        // lane. With AVX-512 enabled the compiler broadcasts the byte straight from memory,
+        // which saves each state's store a broadcast (three a pixel); without, a byte's
+        // broadcast took a scalar load, two moves and a shuffle.
+        let splat4 = |m: *const u8| {
+            if WIDE {
+                _mm256_set1_epi8(*m as i8)
+            } else {
+                _mm256_set1_epi32((m as *const i32).read_unaligned())
+            }
+        };
         // The window of state `q` seen from a pixel whose band starts `s` above q's (band
         // indices s − 1 ..= s + K): in the state itself, or for larger shifts in `big_row`
         // (no overlap) or a copy in `far`, which the next window may overwrite.
