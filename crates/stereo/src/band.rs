@@ -1916,7 +1916,9 @@ unsafe fn wta_row_avx512(
     let (mut best_r, mut d_r) = RIGHT.with_borrow_mut(std::mem::take);
     for v in [&mut best_r, &mut d_r] {
         v.clear();
-        v.resize(w + K, u16::MAX);
+        // Columns −K .. w at 0 .., and K more that only the window's whole-register loads
+        // of an entering column reach (see `RightWindow512::place`).
+        v.resize(w + 2 * K, u16::MAX);
     }
     let mut win = RightWindow512::new();
     // SAFETY (whole block): loads of 32 u16 at x · K of `f` and `b` for x < w (asserted
@@ -1962,7 +1964,7 @@ unsafe fn wta_row_avx512(
                         _mm512_loadu_si512(f.as_ptr().add(x * K) as *const _),
                         _mm512_loadu_si512(b.as_ptr().add(x * K) as *const _),
                     );
-                    // (x + 1 − o + K <= w + K: both rows' length.)
+                    // (x + 1 − o + 2K <= w + 2K: both rows' length.)
                     win.place(x + 1 - o, &mut best_r, &mut d_r);
                     win.update(v, o);
                     _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane)
@@ -1995,7 +1997,7 @@ unsafe fn wta_row_avx512(
                             _mm512_or_si512(_mm512_slli_epi16::<5>(v), lane),
                         );
                         // The window sees the sums with the outside lanes all ones.
-                        // (x + 1 − o + K <= w + K: both rows' length.)
+                        // (x + 1 − o + 2K <= w + 2K: both rows' length.)
                         win.place(x + 1 - o, &mut best_r, &mut d_r);
                         win.update(_mm512_mask_mov_epi16(ones, inside, v), o);
                         key
@@ -2167,14 +2169,15 @@ impl RightWindow512 {
     /// Moves the window to start at column `at` ([`RightWindow::place`]).
     ///
     /// # Safety
-    /// `at + K <= best_r.len()` and `d_r.len() == best_r.len()`: the slide's loads and
+    /// `at + 2K <= best_r.len()` and `d_r.len() == best_r.len()`: the slide's loads and
     /// stores go unchecked (four bounds checks a pixel, with the slices' lengths reloaded
-    /// from the stack; without them the WTA rows 2-3 % faster in a microbenchmark).
+    /// from the stack; without them the WTA rows 2-3 % faster in a microbenchmark), and the
+    /// column entering a slide by one comes in a whole register's load from it.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     #[inline]
     unsafe fn place(&mut self, at: usize, best_r: &mut [u16], d_r: &mut [u16]) {
         use std::arch::x86_64::*;
-        debug_assert!(at + K <= best_r.len() && d_r.len() == best_r.len());
+        debug_assert!(at + 2 * K <= best_r.len() && d_r.len() == best_r.len());
         if self.open && at == self.at {
             return;
         }
@@ -2182,18 +2185,22 @@ impl RightWindow512 {
             // Column `self.at` is final; everything moves down one slot and the column
             // entering at the top brings what memory holds for it.
             let top = at + K - 1;
-            // SAFETY: self.at < top < at + K <= both lengths (the caller's promise); a load
-            // of the 32-lane table.
+            // SAFETY: self.at < top and top + K < at + 2K <= both lengths (the caller's
+            // promise); a load of the 32-lane table.
             unsafe {
                 *best_r.get_unchecked_mut(self.at) =
                     _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.c)) as u16;
                 *d_r.get_unchecked_mut(self.at) =
                     _mm_extract_epi16::<0>(_mm512_castsi512_si128(self.d)) as u16;
                 let down = _mm512_loadu_si512(DOWN.as_ptr() as *const _);
-                let entering = |v: u16| _mm512_zextsi128_si512(_mm_cvtsi32_si128(v as i32));
+                // The entering column is lane 0 of a load from it (lane K of the permute's
+                // operands): a load the permute takes from memory, where a scalar load and a
+                // move into a vector were two instructions. (The slides' own stores lie below
+                // `top`.)
+                let entering = |v: *const u16| _mm512_loadu_si512(v as *const _);
                 self.c =
-                    _mm512_permutex2var_epi16(self.c, down, entering(*best_r.get_unchecked(top)));
-                self.d = _mm512_permutex2var_epi16(self.d, down, entering(*d_r.get_unchecked(top)));
+                    _mm512_permutex2var_epi16(self.c, down, entering(best_r.as_ptr().add(top)));
+                self.d = _mm512_permutex2var_epi16(self.d, down, entering(d_r.as_ptr().add(top)));
             }
             self.at = at;
             return;
