@@ -23,6 +23,7 @@ use image::GrayImage;
 use multiversion::multiversion;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 /// Dense matching settings.
@@ -363,7 +364,22 @@ impl Matcher {
         // woken (a futex round trip, and the workers' sleep, per loop).
         let t0 = Instant::now();
         let mut out = if rayon::current_thread_index().is_none() {
-            rayon::scope(|_| self.run_in_pool(left, right))
+            let done = AtomicBool::new(false);
+            rayon::scope(|scope| {
+                if rayon::current_num_threads() > 1 {
+                    // A helper that takes the match's work as it appears and does not sleep
+                    // while the match runs (see `help_until`): between the stages' short
+                    // parallel loops an idle worker went to sleep, and each loop then began
+                    // on one thread while the other was woken (sampled every 2 ms through a
+                    // 640x368 match on two threads, a worker slept in half the samples, with
+                    // the helper in a sixth; the match 5-7 % faster by turns).
+                    scope.spawn(|_| help_until(&done));
+                }
+                // Set when the match ends, a panic's unwinding included (the scope waits for
+                // the helper).
+                let _stop = SetOnDrop(&done);
+                self.run_in_pool(left, right)
+            })
         } else {
             self.run_in_pool(left, right)
         }?;
@@ -566,6 +582,40 @@ impl Matcher {
             matched_fraction: matched as f32 / (w * h) as f32,
             timings: t,
         })
+    }
+}
+
+/// Runs the pool's pending jobs on this worker, spinning between them instead of sleeping,
+/// until `done` or until nothing has come for [`HELP_IDLE`]: what a rayon worker waiting in a
+/// join does (it runs others' jobs meanwhile), without the sleep it falls into after a few
+/// dozen idle rounds, and so without the wake-up (a futex call, and on a virtual machine a
+/// halted vCPU's) that every parallel loop after such a sleep began with. The idle limit keeps
+/// it from blocking forever where it runs nested above a job that `done` waits for (possible
+/// when several threads outside the pool match at once): it then returns, as a worker would
+/// sleep, after at most that long.
+fn help_until(done: &AtomicBool) {
+    let mut last = Instant::now();
+    while !done.load(Ordering::Acquire) {
+        if rayon::yield_now() == Some(rayon::Yield::Executed) {
+            last = Instant::now();
+        } else if last.elapsed() > HELP_IDLE {
+            return;
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// How long [`help_until`] waits for work: longer than the gaps between a match's parallel
+/// loops (microseconds), short against a frame.
+const HELP_IDLE: std::time::Duration = std::time::Duration::from_micros(500);
+
+/// Sets its flag when dropped.
+struct SetOnDrop<'a>(&'a AtomicBool);
+
+impl Drop for SetOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
     }
 }
 

@@ -137,6 +137,48 @@ fn a_kept_matcher_equals_a_fresh_one_across_sizes() {
     }
 }
 
+/// Several threads outside rayon's pool matching at once (as `cargo test` does, or an
+/// application with one matcher per camera) all finish, each with the bits one match alone
+/// gives: every match brings a helper job that spins for its work (`Matcher::run`), and such a
+/// helper may run nested above another match's jobs; its idle limit must let them go on.
+#[test]
+fn concurrent_matches_from_outside_the_pool_finish_and_agree() {
+    let t = Texture::new(9, 200, 100);
+    let (left, right) = (image(|x, y| t.at(x, y)), image(|x, y| t.at(x + 4.0, y)));
+    let cfg = configs()[1];
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let want = bits(
+        &Matcher::new(cfg)
+            .unwrap()
+            .run(&left, &right)
+            .unwrap()
+            .disparity
+            .data,
+    );
+    let (tx, rx) = std::sync::mpsc::channel();
+    for _ in 0..6 {
+        let (tx, l, r) = (tx.clone(), left.clone(), right.clone());
+        std::thread::spawn(move || {
+            let mut m = Matcher::new(cfg).unwrap();
+            let maps: Vec<Vec<u32>> = (0..8)
+                .map(|_| bits(&m.run(&l, &r).unwrap().disparity.data))
+                .collect();
+            tx.send(maps).unwrap();
+        });
+    }
+    for _ in 0..6 {
+        // A deadlock fails the test instead of hanging it (the 48 matches take well under
+        // a second here).
+        let maps = rx
+            .recv_timeout(std::time::Duration::from_secs(120))
+            .expect("every thread's matches finish");
+        assert!(
+            maps.iter().all(|m| *m == want),
+            "the same bits as one match alone"
+        );
+    }
+}
+
 #[test]
 fn slanted_plane() {
     let t = Texture::new(2, 200, 100);
