@@ -5,7 +5,8 @@ usage: stereo_opencv.py OUT_DIR RUNS SCENE_DIR:NUM_DISPARITIES ...
 For each scene writes OUT_DIR/NAME.pfm (OpenCV's disparity, inf = no estimate) and
 OUT_DIR/NAME_filled.pfm (holes filled along the row with the lower of the nearest valid
 neighbours, the README's "after row hole filling"), and prints one JSON line with the median
-time over RUNS runs with OpenCV's default threads and with one thread. Scoring is done by the
+time over RUNS runs with OpenCV's default threads and with one thread (and OpenCV's version: the
+peer's speed moves with it). Scoring is done by the
 Rust bench with the same code as deepfly's own maps.
 """
 import json
@@ -82,7 +83,8 @@ def main():
         disp[raw < 0] = np.inf
         write_pfm(os.path.join(out, name + ".pfm"), disp)
         write_pfm(os.path.join(out, name + "_filled.pfm"), fill_rows(disp))
-        print(json.dumps({"scene": name, "ms": ms, "ms_1thread": ms1, "threads": cv2.getNumThreads()}), flush=True)
+        print(json.dumps({"scene": name, "ms": ms, "ms_1thread": ms1, "threads": cv2.getNumThreads(),
+                          "version": cv2.__version__}), flush=True)
 
 
 if __name__ == "__main__":

@@ -245,6 +245,14 @@ fn main() {
         });
     }
     let n = rows.len() as f64;
+    // The peer's version, as its script reported it (its speed moves with it).
+    let opencv_version = peer
+        .values()
+        .find_map(|v| v["version"].as_str())
+        .map(str::to_string);
+    let named = opencv_version
+        .as_deref()
+        .map_or("OpenCV".to_string(), |v| format!("OpenCV {v}"));
     let avg = |f: &dyn Fn(&Row) -> Option<f64>| -> Option<f64> {
         let v: Option<Vec<f64>> = rows.iter().map(f).collect();
         v.map(|v| v.iter().sum::<f64>() / n)
@@ -252,7 +260,7 @@ fn main() {
     let fmt = |v: Option<f64>| v.map_or("n/a".into(), |v| format!("{v:.2}"));
     let mut md = format!(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
-         OpenCV StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
+         {named} StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
          Times are medians of kept-matcher runs (each setting's runs back to back, as the peer's), the fastest of {rounds} such medians for deepfly and of {} for the peer, the two alternating; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread; the paired ratios are the medians over the rounds of each round's deepfly median against the faster of the peer's right before and after it (runs a second or two apart). \
          +refine = the optional slanted-plane stage; 4 paths = `fine_paths = 4` (full-size level of the pyramid; \
          scenes under 64 disparities run one level and are unchanged).\n\n\
@@ -338,7 +346,11 @@ fn main() {
             |m| format!("{m:.1}")
         )
     ));
-    let report = serde_json::json!({ "scenes": rows, "peak_rss_mb_640x368x64": mem });
+    let report = serde_json::json!({
+        "scenes": rows,
+        "peak_rss_mb_640x368x64": mem,
+        "opencv_version": opencv_version,
+    });
     std::fs::write(
         out_dir.join("stereo.json"),
         serde_json::to_string_pretty(&report).unwrap(),
