@@ -14,8 +14,13 @@ With WEIGHTS (an export of `dftrain export` / deepfly-train's `export_net`) and 
 640x368 map as little-endian float32, row-major), the timed network carries those weights
 and the line also holds its outputs on INPUT, for the bench to cross-check against dfinfer's
 lean runtime.
+
+BENCH_TORCH_DEVICE (default cpu) names the torch device, `cuda` on a GPU machine (the GPU step
+of the bench, bench/gpu.sh): the times then wait for the GPU (torch.cuda.synchronize), in
+strict float32 (no TF32), as Burn computes, and the line names the device.
 """
 import json
+import os
 import sys
 import time
 
@@ -105,8 +110,17 @@ def load_exported(net, path):
 def main():
     forwards, steps = int(sys.argv[1]), int(sys.argv[2])
     threads = int(sys.argv[3]) if len(sys.argv) > 3 else 2
+    device = torch.device(os.environ.get("BENCH_TORCH_DEVICE", "cpu"))
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    if device.type == "cuda":
+        torch.backends.cudnn.allow_tf32 = False
+        torch.backends.cuda.matmul.allow_tf32 = False
+
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     net = ResNet51()
     params = sum(p.numel() for p in net.parameters() if p.requires_grad)
     outputs = None
@@ -116,6 +130,7 @@ def main():
 
         load_exported(net, sys.argv[4])
         x1 = torch.from_numpy(np.fromfile(sys.argv[5], dtype="<f4").reshape(1, 1, 368, 640))
+    net, x1 = net.to(device), x1.to(device)
 
     net.eval()
     fwd = []
@@ -123,21 +138,23 @@ def main():
         if len(sys.argv) > 5:
             outputs = net(x1)[0].tolist()
         net(x1)
+        sync()
         for _ in range(forwards):
             t0 = time.perf_counter()
             net(x1)
+            sync()
             fwd.append((time.perf_counter() - t0) * 1e3)
 
     net.train()
     opt = torch.optim.SGD(net.parameters(), lr=1e-6, momentum=0.9, weight_decay=1e-4)
-    x6, t6 = torch.rand(6, 1, 368, 640), torch.rand(6, 12)
+    x6, t6 = torch.rand(6, 1, 368, 640, device=device), torch.rand(6, 12, device=device)
 
     def step():
         opt.zero_grad(set_to_none=True)
         loss = ((net(x6) - t6) ** 2).sum() / (2 * 6)
         loss.backward()
         opt.step()
-        return loss.item()
+        sync()
 
     step()
     st = []
@@ -146,8 +163,8 @@ def main():
         step()
         st.append((time.perf_counter() - t0) * 1e3)
     print(json.dumps({
-        "torch": torch.__version__, "threads": threads, "parameters": params,
-        "forward_ms": fwd, "step_ms": st, "outputs": outputs,
+        "torch": torch.__version__, "threads": threads, "device": str(device),
+        "parameters": params, "forward_ms": fwd, "step_ms": st, "outputs": outputs,
     }))
 
 

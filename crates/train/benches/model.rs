@@ -1,8 +1,9 @@
 //! `make bench`: the paper's 51-layer ResNet (§4.1, ResNetConfig defaults) at 640x368 —
 //! forward latency at batch 1 and the training step at batch 6 (Euclidean loss, SGD with
 //! momentum and weight decay, §4.3) — on Burn's backend `BENCH_DEVICE` (default `flex`, the
-//! fast CPU one), against PyTorch CPU with 2 threads (bench/model_torch.py, same network) in
-//! the same run, rounds interleaved so that both see the same load on this shared machine.
+//! fast CPU one), against PyTorch CPU with 2 threads (bench/model_torch.py, same network; on
+//! the device BENCH_TORCH_DEVICE names, `cuda` in bench/gpu.sh's GPU run) in the same run,
+//! rounds interleaved so that both see the same load on this shared machine.
 //! Medians over every timed pass; BENCH_ROUNDS rounds (default 2) of BENCH_FORWARDS forward
 //! passes (default 5) and BENCH_STEPS steps (default 3) each, after one warm-up of each.
 //! dfinfer's lean runtime runs the same exported weights in a child process, like PyTorch.
@@ -20,6 +21,18 @@ fn env(name: &str, default: usize) -> usize {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
+}
+
+/// The repository: the working directory when it is a checkout's root (a bench binary carried
+/// to another machine, as bench/gpu.sh runs it), else where this bench was built (`cargo
+/// bench` runs it in crates/train).
+fn repo_root() -> std::path::PathBuf {
+    let here = std::env::current_dir().unwrap_or_default();
+    if here.join("bench/model_torch.py").is_file() {
+        here
+    } else {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    }
 }
 
 fn median(mut v: Vec<f64>) -> Option<f64> {
@@ -147,8 +160,7 @@ fn main() {
     let bytes: Vec<u8> = x1_values.iter().flat_map(|v| v.to_le_bytes()).collect();
     std::fs::write(&input_file, bytes).expect("writing the input");
 
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/model_torch.py");
+    let script = repo_root().join("bench/model_torch.py");
     let (mut bf, mut bs, mut tf, mut ts) = (vec![], vec![], vec![], vec![]);
     let mut torch: Option<serde_json::Value> = None;
     for round in 0..rounds {
@@ -268,6 +280,7 @@ fn main() {
         },
         "pytorch": torch.as_ref().map(|v| serde_json::json!({
             "version": v["torch"],
+            "device": v["device"],
             "threads": v["threads"],
             "forward_batch1_ms": tf,
             "step_batch6_ms": ts,
@@ -288,7 +301,7 @@ fn main() {
         "forwards_per_round": forwards,
         "steps_per_round": steps,
     });
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/bench");
+    let dir = repo_root().join("target/bench");
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(
         dir.join("model.json"),
@@ -301,7 +314,7 @@ fn main() {
     let md = format!(
         "# ResNet-51 at 640x368 ({params} trainable parameters)\n\n\
          Medians of {n_f} forward passes and {n_s} training steps per side, {rounds} interleaved \
-         rounds. Burn 0.22.1 backend `{backend}`; PyTorch {tv} CPU, 2 threads.\n\n\
+         rounds. Burn 0.22.1 backend `{backend}`; PyTorch {tv} {td}.\n\n\
          | | Burn | PyTorch | Burn / PyTorch |\n|---|---|---|---|\n\
          | forward, batch 1 (ms) | {} | {} | {} |\n\
          | training step, batch 6 (ms) | {} | {} | {} |\n\
@@ -323,9 +336,14 @@ fn main() {
         n_f = forwards * rounds,
         n_s = steps * rounds,
         tp = torch_parity.map_or("not run".to_string(), |d| format!("{d:.1e}")),
-        tv = torch
-            .as_ref()
-            .map_or("(not run)".to_string(), |v| v["torch"].to_string()),
+        tv = torch.as_ref().map_or("(not run)".to_string(), |v| {
+            v["torch"].as_str().unwrap_or("(unnamed)").to_string()
+        }),
+        // The peer's device as it reported it (BENCH_TORCH_DEVICE; cpu before it said).
+        td = match torch.as_ref().and_then(|v| v["device"].as_str()) {
+            Some(d) if d.starts_with("cuda") => format!("on `{d}` (float32, no TF32)"),
+            _ => "CPU, 2 threads".to_string(),
+        },
     );
     std::fs::write(dir.join("model.md"), &md).unwrap();
     println!("{md}");
