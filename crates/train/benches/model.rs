@@ -255,8 +255,16 @@ fn main() {
         })
     });
     if let Some(d) = torch_parity {
+        // On a GPU, cuDNN's convolution algorithms may sum in other orders than the CPU
+        // kernels (not yet measured there): a looser bound, still far below what another
+        // architecture or misplaced weights would give.
+        let on_gpu = torch
+            .as_ref()
+            .and_then(|v| v["device"].as_str())
+            .is_some_and(|d| d.starts_with("cuda"));
+        let bound = if on_gpu { 1e-3 } else { 1e-4 };
         assert!(
-            d < 1e-4,
+            d < bound,
             "PyTorch on the exported weights differs from the lean runtime by {d:e}"
         );
     }
