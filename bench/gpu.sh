@@ -7,8 +7,8 @@
 #                        `--features wgpu` (not built by CI: it rebuilds most of Burn), copies
 #                        it, stripped and xz-compressed, to .gpu/model-bench.xz (~10 MB: the
 #                        stripped binary, ~60 MB, would not fit the 64 MiB a device call
-#                        carries) and fetches the Vulkan loader's package into .gpu/ (.gpu is
-#                        ignored by git)
+#                        carries) and fetches the Vulkan loader's packages into .gpu/ (.gpu
+#                        is ignored by git)
 #   bench/gpu.sh run     on the GPU machine, from the checkout's root, with .gpu carried:
 #                        writes target/bench/model.{json,md} and copies them, the log and
 #                        nvidia-smi's report to $OUT (default target/bench/gpu)
@@ -36,13 +36,14 @@ for line in sys.stdin:
     strip .gpu/model-bench
     xz -T0 -6 .gpu/model-bench
     grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >>.git/info/exclude
-    # The Vulkan loader, in case the GPU machine's image lacks it (the NVIDIA driver brings
-    # the rest). amd64 whatever this machine is: the GPU machine is x86-64.
+    # The Vulkan loader and the GL vendor-neutral libraries that NVIDIA's Vulkan driver
+    # links (the set the device machine's notes name), in case its image lacks them. amd64
+    # whatever this machine is: the GPU machine is x86-64.
     lists=$(mktemp -d)
     mkdir -p "$lists/partial"
     o="-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=$lists"
     apt-get $o update >/dev/null
-    (cd .gpu && apt-get $o download libvulkan1)
+    (cd .gpu && apt-get $o download libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2)
     rm -rf "$lists"
     ls -l .gpu
     ;;
@@ -60,10 +61,10 @@ run)
     nvidia-smi >"$out/nvidia-smi.txt" 2>&1
     log="$out/model-gpu.log"
     : >"$log"
-    if ! ldconfig -p | grep -q 'libvulkan\.so\.1'; then
+    if ! ldconfig -p | grep -q 'libvulkan\.so\.1' || ! ldconfig -p | grep -q 'libGLdispatch\.so\.0'; then
         for f in .gpu/*.deb; do [ -f "$f" ] && dpkg -x "$f" /; done
         ldconfig
-        echo "Vulkan loader unpacked from .gpu" >>"$log"
+        echo "Vulkan loader and GL libraries unpacked from .gpu" >>"$log"
     fi
     icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
     if [ -z "${VK_DRIVER_FILES:-}" ] && [ -f "$icd" ]; then
