@@ -5,9 +5,9 @@ usage: stereo_opencv.py OUT_DIR RUNS SCENE_DIR:NUM_DISPARITIES ...
 For each scene writes OUT_DIR/NAME.pfm (OpenCV's disparity, inf = no estimate) and
 OUT_DIR/NAME_filled.pfm (holes filled along the row with the lower of the nearest valid
 neighbours, the README's "after row hole filling"), and prints one JSON line with the median
-time over RUNS runs with OpenCV's default threads and with one thread (and OpenCV's version: the
-peer's speed moves with it). Scoring is done by the
-Rust bench with the same code as deepfly's own maps.
+time over RUNS runs with OpenCV's default threads and with one thread, and OpenCV's version
+(the peer's speed moves with it). Scoring is done by the Rust bench with the same code as
+deepfly's own maps.
 """
 import json
 import os

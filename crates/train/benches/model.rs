@@ -254,14 +254,15 @@ fn main() {
                 .fold(0f64, f64::max)
         })
     });
+    // The peer on a GPU (BENCH_TORCH_DEVICE=cuda, bench/gpu.sh).
+    let on_gpu = torch
+        .as_ref()
+        .and_then(|v| v["device"].as_str())
+        .is_some_and(|d| d.starts_with("cuda"));
     if let Some(d) = torch_parity {
         // On a GPU, cuDNN's convolution algorithms may sum in other orders than the CPU
         // kernels (not yet measured there): a looser bound, still far below what another
         // architecture or misplaced weights would give.
-        let on_gpu = torch
-            .as_ref()
-            .and_then(|v| v["device"].as_str())
-            .is_some_and(|d| d.starts_with("cuda"));
         let bound = if on_gpu { 1e-3 } else { 1e-4 };
         assert!(
             d < bound,
@@ -330,7 +331,7 @@ fn main() {
          dfinfer's lean runtime (no Burn; batch norm folded, {conv}; in a process of its own, \
          as PyTorch), same weights: forward, batch 1 {} ms, {} of PyTorch's (largest difference to Burn's outputs, relative to 1 + |Burn's|, {parity:.1e}; \
          to PyTorch's on the same exported weights, {tp}).\n\n\
-         Targets: training step within 1.5x of PyTorch; lean forward at most 0.3x PyTorch's.\n",
+         {targets}\n",
         f(bf),
         f(tf),
         r(ratio(bf, tf)),
@@ -347,6 +348,13 @@ fn main() {
         tv = torch.as_ref().map_or("(not run)".to_string(), |v| {
             v["torch"].as_str().unwrap_or("(unnamed)").to_string()
         }),
+        // The CPU run's targets; beside a GPU peer the lean runtime (CPU) ratio means little.
+        targets = if on_gpu {
+            "PyTorch ran on the GPU and the lean runtime on the CPU: the targets (training \
+             step within 1.5x of PyTorch, lean forward at most 0.3x) are the CPU run's."
+        } else {
+            "Targets: training step within 1.5x of PyTorch; lean forward at most 0.3x PyTorch's."
+        },
         // The peer's device as it reported it (BENCH_TORCH_DEVICE; cpu before it said).
         td = match torch.as_ref().and_then(|v| v["device"].as_str()) {
             Some(d) if d.starts_with("cuda") => format!("on `{d}` (float32, no TF32)"),
