@@ -3,7 +3,8 @@
 //! same code (deepfly_stereo::eval). Per scene, BENCH_ROUNDS rounds (default 5) alternate
 //! between the two: the peer, then deepfly and the peer again in each round; each side's time
 //! is the fastest of its medians of BENCH_RUNS runs (default 5) — the peer's BENCH_ROUNDS + 1,
-//! deepfly's BENCH_ROUNDS — and the paired ratio is the median over rounds of deepfly's
+//! deepfly's BENCH_ROUNDS — each after untimed calls (the peer's ten in each of its processes,
+//! deepfly's BENCH_WARMUP, default 2, per setting and round), and the paired ratio is the median over rounds of deepfly's
 //! median against the faster of the peer's right before and right after it. Writes
 //! target/bench/stereo.json and target/bench/stereo.md.
 
@@ -61,6 +62,12 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(5);
+    // Untimed calls of each setting before its timed runs in every round (the peer makes ten
+    // before each of its timings).
+    let warmup: usize = std::env::var("BENCH_WARMUP")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
     let rounds: usize = std::env::var("BENCH_ROUNDS")
         .ok()
         .and_then(|v| v.parse().ok())
@@ -182,14 +189,19 @@ fn main() {
         for _ in 0..rounds {
             let mut times: [Vec<f64>; 4] = Default::default();
             for (i, m) in matchers.iter_mut().enumerate() {
-                for _ in 0..runs {
+                // Untimed calls first, as the peer's process makes before its timed runs: the
+                // first runs after the peer's process found the caches and the pool's workers
+                // cold (5-20 % slower, by the per-run times of a bench run).
+                for r in 0..warmup + runs {
                     let o = if i == ONE_THREAD {
                         one.install(|| m.run(&scene.left, &scene.right))
                     } else {
                         m.run(&scene.left, &scene.right)
                     }
                     .unwrap();
-                    times[i].push(o.timings.total_ms);
+                    if r >= warmup {
+                        times[i].push(o.timings.total_ms);
+                    }
                     last[i] = Some(o);
                 }
             }
@@ -261,7 +273,7 @@ fn main() {
     let mut md = format!(
         "# deepfly-stereo bench\n\nScenes of ../shared/stereo, scored over mask_nonocc (no estimate = bad). \
          {named} StereoSGBM SGBM_3WAY (blockSize 5, P1 200, P2 800, uniqueness 10, speckle 100/2) ran in the same run. \
-         Times are medians of kept-matcher runs (each setting's runs back to back, as the peer's), the fastest of {rounds} such medians for deepfly and of {} for the peer, the two alternating; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread; the paired ratios are the medians over the rounds of each round's deepfly median against the faster of the peer's right before and after it (runs a second or two apart). \
+         Times are medians of kept-matcher runs (each setting's runs back to back, as the peer's, after {warmup} untimed calls per round where the peer makes ten), the fastest of {rounds} such medians for deepfly and of {} for the peer, the two alternating; the ratio is deepfly / OpenCV (default threads), the 1-thread ratio deepfly on one thread / OpenCV on one thread; the paired ratios are the medians over the rounds of each round's deepfly median against the faster of the peer's right before and after it (runs a second or two apart). \
          +refine = the optional slanted-plane stage; 4 paths = `fine_paths = 4` (full-size level of the pyramid; \
          scenes under 64 disparities run one level and are unchanged).\n\n\
          | scene | size | D | deepfly bad-1 | bad-2 | MAE | density | +refine bad-2 | 4 paths bad-2 | OpenCV bad-2 | filled bad-2 | density | deepfly ms | +refine ms | 4 paths ms | OpenCV ms | ratio | deepfly 1-thread ms | OpenCV 1-thread ms | 1-thread ratio | paired ratio | 1-thread paired |\n\
@@ -350,6 +362,9 @@ fn main() {
         "scenes": rows,
         "peak_rss_mb_640x368x64": mem,
         "opencv_version": opencv_version,
+        "rounds": rounds,
+        "runs": runs,
+        "warmup_calls": warmup,
     });
     std::fs::write(
         out_dir.join("stereo.json"),
