@@ -4,9 +4,9 @@
 //! between the two: the peer, then deepfly and the peer again in each round; each side's time
 //! is the fastest of its medians of BENCH_RUNS runs (default 5) — the peer's BENCH_ROUNDS + 1,
 //! deepfly's BENCH_ROUNDS — each after untimed calls (the peer's ten in each of its processes,
-//! deepfly's BENCH_WARMUP, default 2, per setting and round), and the paired ratio is the median over rounds of deepfly's
-//! median against the faster of the peer's right before and right after it. Writes
-//! target/bench/stereo.json and target/bench/stereo.md.
+//! deepfly's BENCH_WARMUP, default 2, per setting and round), and the paired ratio is the
+//! median over rounds of deepfly's median against the faster of the peer's right before and
+//! right after it. Writes target/bench/stereo.json and target/bench/stereo.md.
 
 use deepfly_core::disparity::read_pfm;
 use deepfly_stereo::eval::{Scene, Scores, scenes_in, score};
@@ -190,8 +190,8 @@ fn main() {
             let mut times: [Vec<f64>; 4] = Default::default();
             for (i, m) in matchers.iter_mut().enumerate() {
                 // Untimed calls first, as the peer's process makes before its timed runs: the
-                // first runs after the peer's process found the caches and the pool's workers
-                // cold (5-20 % slower, by the per-run times of a bench run).
+                // first one to four runs after the peer's process were 5-60 % slower than the
+                // rest (per-run times of bench runs; cold caches and sleeping workers).
                 for r in 0..warmup + runs {
                     let o = if i == ONE_THREAD {
                         one.install(|| m.run(&scene.left, &scene.right))
