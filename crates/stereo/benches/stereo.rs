@@ -50,6 +50,18 @@ struct Row {
     opencv_filled: Option<Scores>,
     opencv_ms: Option<f64>,
     opencv_1thread_ms: Option<f64>,
+    /// Every round's medians: the spread behind the fastest ones and the paired ratios.
+    rounds: Vec<Round>,
+}
+
+/// One round of a scene: deepfly's medians on default threads and on one thread, and the
+/// peer's (default threads, one thread) right before and right after them.
+#[derive(Serialize)]
+struct Round {
+    deepfly_ms: f64,
+    deepfly_1thread_ms: f64,
+    opencv_before_ms: [Option<f64>; 2],
+    opencv_after_ms: [Option<f64>; 2],
 }
 
 fn main() {
@@ -186,6 +198,10 @@ fn main() {
             .unwrap();
         let mut best = [f64::MAX; 4];
         let mut last: Vec<Option<StereoOutput>> = vec![None, None, None, None];
+        let mut round_log = Vec::with_capacity(rounds);
+        let peer_ms = |p: &Option<serde_json::Value>| {
+            ["ms", "ms_1thread"].map(|k| p.as_ref().and_then(|v| v[k].as_f64()))
+        };
         for _ in 0..rounds {
             let mut times: [Vec<f64>; 4] = Default::default();
             for (i, m) in matchers.iter_mut().enumerate() {
@@ -210,6 +226,12 @@ fn main() {
                 *b = b.min(m);
             }
             let peer_next = run_peer(scene);
+            round_log.push(Round {
+                deepfly_ms: med[0],
+                deepfly_1thread_ms: med[ONE_THREAD],
+                opencv_before_ms: peer_ms(&peer_prev),
+                opencv_after_ms: peer_ms(&peer_next),
+            });
             if let Some(p) = faster(peer_prev, peer_next.clone()) {
                 for (r, (k, i)) in paired
                     .iter_mut()
@@ -254,6 +276,7 @@ fn main() {
             opencv_filled: peer_score("_filled"),
             opencv_ms: p.and_then(|v| v["ms"].as_f64()),
             opencv_1thread_ms: p.and_then(|v| v["ms_1thread"].as_f64()),
+            rounds: round_log,
         });
     }
     let n = rows.len() as f64;
@@ -362,9 +385,9 @@ fn main() {
         "scenes": rows,
         "peak_rss_mb_640x368x64": mem,
         "opencv_version": opencv_version,
-        "rounds": rounds,
-        "runs": runs,
-        "warmup_calls": warmup,
+        "rounds_per_scene": rounds,
+        "runs_per_round": runs,
+        "warmup_calls_per_round": warmup,
     });
     std::fs::write(
         out_dir.join("stereo.json"),
