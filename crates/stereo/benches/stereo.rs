@@ -206,8 +206,9 @@ fn main() {
             let mut times: [Vec<f64>; 4] = Default::default();
             for (i, m) in matchers.iter_mut().enumerate() {
                 // Untimed calls first, as the peer's process makes before its timed runs: the
-                // first one to four runs after the peer's process were 5-60 % slower than the
-                // rest (per-run times of bench runs; cold caches and sleeping workers).
+                // first one to four runs after the peer's process were 5-60 % slower than
+                // the rest (per-run times of bench runs; cold caches and sleeping workers,
+                // probably).
                 for r in 0..warmup + runs {
                     let o = if i == ONE_THREAD {
                         one.install(|| m.run(&scene.left, &scene.right))
